@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -83,24 +84,18 @@ def load_nuplan_npz(path: str | os.PathLike, *, cfg: SceneConfig = SceneConfig()
 
 def _read_arrays(path: str) -> dict[str, np.ndarray]:
     try:
-        with np.load(path, allow_pickle=False) as data:
-            names = list(data.files)
-            arrays = {}
-            for key in names:
-                try:
-                    arrays[key] = data[key]
-                except ValueError as err:  # object arrays need pickle: refused
-                    raise DataFormatError(f"{path}: key {key!r} holds pickled objects, "
-                                          f"which are refused ({err})") from err
-    except DataFormatError:
-        raise
+        data = np.load(path, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise DataFormatError(f"{path}: not a readable .npz file ({err})") from err
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise DataFormatError(f"{path}: not an .npz archive (a single .npy array)")
+    with data:
+        arrays = {key: _read_member(path, data, key) for key in data.files}
     for key, shape in {**NUPLAN_KEYS, **OPTIONAL_TREE_KEYS}.items():
         if key not in arrays:
             if key in NUPLAN_KEYS:
                 raise DataFormatError(f"{path}: missing key {key!r} (expected float32 "
-                                      f"array of shape {shape})")
+                                      f"array of shape {_shape_text(shape)})")
             continue
         _check_array(path, key, arrays[key], shape)
     for key in ("map_name", "token"):
@@ -109,8 +104,32 @@ def _read_arrays(path: str) -> dict[str, np.ndarray]:
     return arrays
 
 
+def _shape_text(shape: tuple) -> str:
+    return "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+
+
+def _expected_text(key: str) -> str:
+    shape = {**NUPLAN_KEYS, **OPTIONAL_TREE_KEYS}.get(key)
+    return "a str scalar" if shape is None else f"float32 of shape {_shape_text(shape)}"
+
+
+def _read_member(path: str, data, key: str) -> np.ndarray:
+    """One array of an open archive; pickled objects and damaged members are refused."""
+    try:
+        return data[key]
+    except ValueError as err:
+        if "pickle" in str(err):  # object arrays need pickle: refused
+            raise DataFormatError(f"{path}: key {key!r} holds pickled objects, which are "
+                                  f"refused (expected {_expected_text(key)})") from err
+        raise DataFormatError(f"{path}: key {key!r} is damaged and cannot be read (expected "
+                              f"{_expected_text(key)}; {err})") from err
+    except (OSError, zipfile.BadZipFile, EOFError, KeyError, zlib.error) as err:
+        raise DataFormatError(f"{path}: key {key!r} is damaged and cannot be read (expected "
+                              f"{_expected_text(key)}; {err})") from err
+
+
 def _check_array(path: str, key: str, value: np.ndarray, shape: tuple) -> None:
-    expected = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    expected = _shape_text(shape)
     if value.ndim != len(shape) or any(s is not None and s != v
                                        for s, v in zip(shape, value.shape)):
         raise DataFormatError(f"{path}: key {key!r} has shape {value.shape}, expected {expected}")

@@ -1,0 +1,132 @@
+"""Multi-head attention: masked softmax, the encoder's self-attention layer, and the
+decoder's cross-attention block with a factorised query (agent token + tree token).
+
+Masks are explicit bools (True = attend). Masked logits are replaced by `mask_value`
+(-1e9) in float32, so a fully masked row gets exactly uniform weights, as the reference's
+additive -1e9 does (a -inf mask would give NaN).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import linen as nn
+
+from dtpp_jax.model.layers import (FeedForward, LayerNorm, Linear, add_last, dtype_of, einsum,
+                                   matmul, xavier_uniform)
+
+
+def split_heads(x, num_heads: int):
+    """(..., D) -> (..., H, D // H); head h holds channels [h*dh, (h+1)*dh)."""
+    return jnp.reshape(x, x.shape[:-1] + (num_heads, x.shape[-1] // num_heads))
+
+
+def merge_heads(x):
+    """(..., H, dh) -> (..., H * dh)."""
+    return jnp.reshape(x, x.shape[:-2] + (x.shape[-2] * x.shape[-1],))
+
+
+def masked_softmax(logits, mask, mask_value: float):
+    """Softmax over the last axis in float32; entries where `mask` is False get `mask_value`.
+
+    logits: (..., K); mask: bool, broadcastable to logits with the same rank.
+    """
+    logits = jnp.where(mask, logits.astype(jnp.float32), jnp.float32(mask_value))
+    return jax.nn.softmax(logits, axis=-1)
+
+
+class SelfAttentionLayer(nn.Module):
+    """Post-norm Transformer encoder layer (PyTorch's layout): x <- LN1(x + MHA(x)),
+    x <- LN2(x + FFN(x)), with a key mask.
+
+    __call__(x (B, S, D), key_valid (B, S) bool, deterministic) -> (B, S, D).
+    """
+
+    num_heads: int
+    ff_dim: int
+    dropout: float = 0.0
+    compute_dtype: str = "float32"
+    mask_value: float = -1e9
+
+    @nn.compact
+    def __call__(self, x, key_valid, deterministic: bool = True):
+        dim = x.shape[-1]
+        cdt = self.compute_dtype
+        scale = np.float32(1.0 / np.sqrt(dim // self.num_heads))
+        q = split_heads(Linear(dim, cdt, name="query")(x), self.num_heads) * scale
+        k = split_heads(Linear(dim, cdt, name="key")(x), self.num_heads)
+        v = split_heads(Linear(dim, cdt, name="value")(x), self.num_heads)
+        logits = einsum("bqhd,bkhd->bhqk", q, k, dtype_of(cdt))
+        probs = masked_softmax(logits, key_valid[:, None, None, :], self.mask_value)
+        probs = nn.Dropout(self.dropout)(probs, deterministic=deterministic)
+        mixed = merge_heads(einsum("bhqk,bkhd->bqhd", probs, v, dtype_of(cdt)))
+        attended = Linear(dim, cdt, name="out")(mixed)
+        attended = nn.Dropout(self.dropout)(attended, deterministic=deterministic)
+        x = LayerNorm(name="norm_1")(x + attended)
+        ff = FeedForward(self.ff_dim, self.dropout, cdt, name="ffn")(x, deterministic)
+        ff = nn.Dropout(self.dropout)(ff, deterministic=deterministic)
+        return LayerNorm(name="norm_2")(x + ff)
+
+
+class SplitQueryLinear(nn.Module):
+    """The query projection of (agent token + tree token), applied to each part separately.
+
+    Because the projection is linear, W(a + t) + b = (W a) + (W t + b): projecting the A agent
+    tokens and the M*n tree tokens apart and broadcast-adding avoids A*M*n projections.
+    __call__(agent (A, D), tree (M, n, D)) -> (agent @ W (A, F), tree @ W + b (M, n, F)).
+    """
+
+    features: int
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, agent, tree):
+        fan_in = agent.shape[-1]
+        kernel = self.param("kernel", xavier_uniform(fan_in, self.features),
+                            (fan_in, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        cdt = dtype_of(self.compute_dtype)
+        return matmul(agent, kernel, cdt), add_last(matmul(tree, kernel, cdt), bias)
+
+
+# probs_fn(q_agent (A, H, dh), q_tree (M, n, H, dh), keys) -> attention weights (any layout)
+# mix_fn(weights, values) -> (A, M, n, H, dh)
+ProbsFn = Callable[..., jax.Array]
+MixFn = Callable[..., jax.Array]
+
+
+class CrossAttentionBlock(nn.Module):
+    """The reference decoder block: a = LN1(MHA(q, kv, kv)) (no residual from the query),
+    out = LN2(a + FFN(a)).
+
+    The query is agent token + tree token (projected apart, see SplitQueryLinear); the
+    attention pattern is supplied by `probs_fn` / `mix_fn` (scene tokens or per-branch
+    causal ego tokens). Keys/values are projected once per call from `memory` (..., D).
+    __call__(agent (A, D), tree (M, n, D), memory, probs_fn, mix_fn, deterministic)
+      -> (A, M, n, D).
+    """
+
+    num_heads: int
+    ff_dim: int
+    dropout: float = 0.0
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, agent, tree, memory, probs_fn: ProbsFn, mix_fn: MixFn,
+                 deterministic: bool = True):
+        dim = agent.shape[-1]
+        cdt = self.compute_dtype
+        scale = np.float32(1.0 / np.sqrt(dim // self.num_heads))
+        q_agent, q_tree = SplitQueryLinear(dim, cdt, name="query")(agent, tree)
+        q_agent = split_heads(q_agent, self.num_heads) * scale
+        q_tree = split_heads(q_tree, self.num_heads) * scale
+        keys = split_heads(Linear(dim, cdt, name="key")(memory), self.num_heads)
+        values = split_heads(Linear(dim, cdt, name="value")(memory), self.num_heads)
+        probs = probs_fn(q_agent, q_tree, keys)
+        probs = nn.Dropout(self.dropout)(probs, deterministic=deterministic)
+        mixed = merge_heads(mix_fn(probs, values))
+        attended = LayerNorm(name="norm_1")(Linear(dim, cdt, name="out")(mixed))
+        ff = FeedForward(self.ff_dim, self.dropout, cdt, name="ffn")(attended, deterministic)
+        return LayerNorm(name="norm_2")(attended + ff)

@@ -1,0 +1,158 @@
+"""Ego-conditioned, query-centric decoder: one call predicts every agent's future under
+every branch of the ego tree.
+
+For each predicted agent (shared weights) and each branch m, time token t:
+  query = agent token + time_embedding[t] + branch embedding (ego step MLP at step T-1);
+  block 1 attends to the scene tokens, block 2 to the branch's own ego time tokens <= t
+  (an n x n causal problem vmapped over branches; no (M*n) x (M*n) mask is ever built);
+  [block 1, block 2] -> MLP -> 10 steps x (x, y, heading) offsets + the agent's present pose.
+Only T / 10 time tokens exist (stage 1 computes 3, not 8). Optional multi-axis
+self-attention (paper) mixes block 2's output over agents and then over branches.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+from dtpp_jax.config import ModelConfig
+from dtpp_jax.model.attention import CrossAttentionBlock, SelfAttentionLayer, masked_softmax
+from dtpp_jax.model.layers import MLP, dtype_of, einsum, normal_init
+
+
+def time_token_count(steps: int, *, cfg: ModelConfig) -> int:
+    """Number of time tokens for a tree of `steps` steps; raises ValueError if not whole."""
+    if steps % cfg.steps_per_token or not 0 < steps // cfg.steps_per_token <= cfg.max_time_tokens:
+        raise ValueError(f"ego_tree has {steps} steps; expected a multiple of "
+                         f"{cfg.steps_per_token} up to {cfg.steps_per_token * cfg.max_time_tokens}")
+    return steps // cfg.steps_per_token
+
+
+def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, mask_value,
+                          compute_dtype=jnp.float32):
+    """Weights of every (agent, branch, time) query over the scene tokens.
+
+    q_agent (A, H, dh), q_tree (M, n, H, dh), keys (N, H, dh); logits are the sum of the
+    two parts' logits (the query projection is linear). A query attends to valid scene
+    tokens if its branch is valid; invalid branches get uniform weights.
+    Returns (A, M, n, H, N) float32.
+    """
+    agent_logits = einsum("ahd,khd->ahk", q_agent, keys, compute_dtype)
+    tree_logits = einsum("mnhd,khd->mnhk", q_tree, keys, compute_dtype)
+    logits = agent_logits[:, None, None] + tree_logits[None]
+    mask = branch_valid[None, :, None, None, None] & scene_valid[None, None, None, None, :]
+    return masked_softmax(logits, mask, mask_value)
+
+
+def branch_causal_probs(q_agent, q_tree, keys, valid, *, mask_value, compute_dtype=jnp.float32):
+    """Causal attention weights within ONE branch (vmap over branches).
+
+    q_agent (A, H, dh), q_tree (n, H, dh), keys (n, H, dh), valid () bool.
+    Query time t attends to key times <= t when the branch is valid (else uniform).
+    Returns (A, n, H, n) float32.
+    """
+    steps = q_tree.shape[0]
+    agent_logits = einsum("ahd,jhd->ahj", q_agent, keys, compute_dtype)
+    tree_logits = einsum("thd,jhd->thj", q_tree, keys, compute_dtype)
+    logits = agent_logits[:, None] + tree_logits[None]
+    causal = jnp.tril(jnp.ones((steps, steps), bool))[None, :, None, :] & valid
+    return masked_softmax(logits, causal, mask_value)
+
+
+class AxisAttention(nn.Module):
+    """Multi-axis self-attention (paper): over the agent axis, then over the branch axis.
+
+    __call__(x (A, M, n, D), agent_valid (A,), branch_valid (M,), deterministic)
+      -> (A, M, n, D). Each axis is one post-norm Transformer layer with a key mask.
+    """
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x, agent_valid, branch_valid, deterministic: bool = True):
+        c = self.cfg
+        agents, branches, steps, dim = x.shape
+        layer = lambda name: SelfAttentionLayer(c.num_heads, c.ff_dim, c.dropout,  # noqa: E731
+                                                c.compute_dtype, c.mask_value, name=name)
+        by_agent = jnp.reshape(jnp.transpose(x, (1, 2, 0, 3)), (branches * steps, agents, dim))
+        agent_keys = jnp.broadcast_to(agent_valid[None], (branches * steps, agents))
+        by_agent = layer("agent_axis")(by_agent, agent_keys, deterministic)
+        x = jnp.transpose(jnp.reshape(by_agent, (branches, steps, agents, dim)), (2, 0, 1, 3))
+        by_branch = jnp.reshape(jnp.transpose(x, (0, 2, 1, 3)), (agents * steps, branches, dim))
+        branch_keys = jnp.broadcast_to(branch_valid[None], (agents * steps, branches))
+        by_branch = layer("branch_axis")(by_branch, branch_keys, deterministic)
+        return jnp.transpose(jnp.reshape(by_branch, (agents, steps, branches, dim)), (0, 2, 1, 3))
+
+
+class Decoder(nn.Module):
+    """Agent futures under every ego branch.
+
+    __call__(agent_tokens (A, D), agent_pose (A, 3) present (x, y, heading), agent_valid (A,),
+             scene_tokens (N, D), scene_valid (N,), ego_tree (M, T, 6), branch_valid (M,),
+             deterministic) -> (M, A, T, 3) (x, y, heading) in the ego frame.
+    """
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, agent_tokens, agent_pose, agent_valid, scene_tokens, scene_valid,
+                 ego_tree, branch_valid, deterministic: bool = True):
+        c = self.cfg
+        cdt = dtype_of(c.compute_dtype)
+        branches, steps, _ = ego_tree.shape
+        tokens = time_token_count(steps, cfg=c)
+        step_features = MLP((c.ego_step_hidden, c.dim), "relu", c.compute_dtype,
+                            name="ego_step_mlp")(ego_tree)  # (M, T, D)
+        time_tokens = jnp.max(jnp.reshape(step_features, (branches, tokens, c.steps_per_token,
+                                                          c.dim)), axis=2)  # (M, n, D)
+        branch_embedding = step_features[:, steps - 1]  # (M, D)
+        time_embedding = self.param("time_embedding", normal_init(1.0),
+                                    (c.max_time_tokens, c.dim))
+        tree = time_embedding[None, :tokens] + branch_embedding[:, None]  # (M, n, D)
+        self.sow("intermediates", "branch_embedding", branch_embedding)
+        self.sow("intermediates", "ego_condition_kv", time_tokens)
+
+        def block(name):
+            return CrossAttentionBlock(c.num_heads, c.ff_dim, c.dropout, c.compute_dtype,
+                                       name=name)
+
+        scene_out = block("scene_block")(
+            agent_tokens, tree, scene_tokens,
+            lambda qa, qt, k: scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
+                                                    branch_valid=branch_valid,
+                                                    mask_value=c.mask_value, compute_dtype=cdt),
+            lambda p, v: einsum("amnhk,khd->amnhd", p, v, cdt), deterministic)
+        per_branch = jax.vmap(lambda qa, qt, k, ok: branch_causal_probs(
+            qa, qt, k, ok, mask_value=c.mask_value, compute_dtype=cdt), in_axes=(None, 0, 0, 0))
+        ego_out = block("ego_block")(
+            agent_tokens, tree, time_tokens,
+            lambda qa, qt, k: per_branch(qa, qt, k, branch_valid),
+            lambda p, v: einsum("mathj,mjhd->amthd", p, v, cdt), deterministic)
+        self.sow("intermediates", "scene_decoding", scene_out)
+        self.sow("intermediates", "ego_condition_decoding", ego_out)
+        if c.axis_attention:
+            ego_out = AxisAttention(c, name="axis_attention")(ego_out, agent_valid, branch_valid,
+                                                              deterministic)
+        features = jnp.concatenate([scene_out, ego_out], axis=-1)  # (A, M, n, 2D)
+        offsets = MLP((c.traj_decoder_hidden, c.steps_per_token * 3), "elu", c.compute_dtype,
+                      name="trajectory_head")(features)
+        agents = agent_tokens.shape[0]
+        offsets = jnp.reshape(offsets, (agents, branches, steps, 3))
+        futures = offsets + agent_pose[:, None, None, :]
+        return jnp.transpose(futures, (1, 0, 2, 3))
+
+
+class EgoHead(nn.Module):
+    """Auxiliary ego plan from the ego token: MLP D -> D (ELU) -> steps*3.
+
+    __call__(ego_token (D,)) -> (steps, 3) (x, y, heading).
+    """
+
+    cfg: ModelConfig
+    steps: int = 80
+
+    @nn.compact
+    def __call__(self, ego_token):
+        out = MLP((self.cfg.dim, self.steps * 3), "elu", self.cfg.compute_dtype,
+                  name="mlp")(ego_token)
+        return jnp.reshape(out, (self.steps, 3))

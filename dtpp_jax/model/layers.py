@@ -1,0 +1,165 @@
+"""Basic layers shared by the encoder, decoder and cost: Linear, LayerNorm, MLP, FFN.
+
+Every matmul goes through `matmul`/`einsum` so that `compute_dtype='bfloat16'` runs it in
+bfloat16 with float32 accumulation; biases, normalisation and activations stay float32.
+Parameters are always float32. Linear kernels are (in, out): y = x @ W + b.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import linen as nn
+
+LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
+
+
+def dtype_of(name: str):
+    """The jnp dtype for a config string ('float32' or 'bfloat16')."""
+    if name not in ("float32", "bfloat16"):
+        raise ValueError(f"cfg.model.compute_dtype must be 'float32' or 'bfloat16', got {name!r}")
+    return jnp.float32 if name == "float32" else jnp.bfloat16
+
+
+def matmul(x, w, compute_dtype=jnp.float32):
+    """x (..., K) @ w (K, N) -> (..., N) float32, operands cast to `compute_dtype`."""
+    if compute_dtype == jnp.float32:
+        return jnp.matmul(x, w)
+    return jnp.matmul(x.astype(compute_dtype), w.astype(compute_dtype),
+                      preferred_element_type=jnp.float32)
+
+
+def einsum(spec: str, a, b, compute_dtype=jnp.float32):
+    """Two-operand einsum returning float32, operands cast to `compute_dtype`."""
+    if compute_dtype == jnp.float32:
+        return jnp.einsum(spec, a, b)
+    return jnp.einsum(spec, a.astype(compute_dtype), b.astype(compute_dtype),
+                      preferred_element_type=jnp.float32)
+
+
+def add_last(x, v):
+    """x (..., D) + v (D,) with explicit broadcasting (rank promotion is disabled)."""
+    return x + jnp.reshape(v, (1,) * (x.ndim - 1) + (-1,))
+
+
+def _bucketed(draw, key, shape, dtype):
+    """Draw `shape` from a 1-D sample whose length is the next power of two.
+
+    Eager initialisation compiles one random kernel per distinct shape (slow on CPU);
+    bucketing the length bounds that to a handful of kernels.
+    """
+    size = int(np.prod(shape))
+    bucket = 1 << max(size - 1, 0).bit_length()
+    return jnp.reshape(draw(key, (bucket,), dtype)[:size], shape)
+
+
+def uniform_init(bound: float):
+    """Initializer U(-bound, bound)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        # Drawn on [0, 1) and scaled afterwards: a bound inside the random call would
+        # compile one kernel per bound.
+        return (2.0 * _bucketed(jax.random.uniform, key, shape, dtype) - 1.0) * bound
+
+    return init
+
+
+def normal_init(stddev: float):
+    """Initializer N(0, stddev^2)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        return stddev * _bucketed(jax.random.normal, key, shape, dtype)
+
+    return init
+
+
+def torch_uniform(scale_dim: int):
+    """PyTorch's default Linear/LSTM init: U(-1/sqrt(fan), 1/sqrt(fan))."""
+    return uniform_init(1.0 / np.sqrt(scale_dim))
+
+
+def xavier_uniform(fan_in: int, fan_out: int):
+    """Glorot uniform for a (fan_in, fan_out) kernel."""
+    return uniform_init(float(np.sqrt(6.0 / (fan_in + fan_out))))
+
+
+class Linear(nn.Module):
+    """Dense layer: (..., in) -> (..., features); params kernel (in, features), bias (features,)."""
+
+    features: int
+    compute_dtype: str = "float32"
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        fan_in = x.shape[-1]
+        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
+        y = matmul(x, kernel, dtype_of(self.compute_dtype))
+        if self.use_bias:
+            y = add_last(y, self.param("bias", torch_uniform(fan_in), (self.features,)))
+        return y
+
+
+def layer_norm(x, scale, bias, eps: float = LAYER_NORM_EPS):
+    """LayerNorm over the last axis in float32 (two-pass variance, as PyTorch)."""
+    x = x.astype(jnp.float32)
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    centred = x - mean
+    var = jnp.mean(centred * centred, axis=-1, keepdims=True)
+    normed = centred * jax.lax.rsqrt(var + eps)
+    return add_last(normed * jnp.reshape(scale, (1,) * (x.ndim - 1) + (-1,)), bias)
+
+
+class LayerNorm(nn.Module):
+    """LayerNorm over the last axis; params scale (D,), bias (D,); eps 1e-5."""
+
+    @nn.compact
+    def __call__(self, x):
+        dim = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (dim,))
+        bias = self.param("bias", nn.initializers.zeros, (dim,))
+        return layer_norm(x, scale, bias)
+
+
+def gelu(x):
+    """Exact (erf) GELU, as PyTorch's default."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+ACTIVATIONS = {"relu": jax.nn.relu, "elu": jax.nn.elu, "gelu": gelu, "none": lambda x: x}
+
+
+class MLP(nn.Module):
+    """Linear layers of widths `features` with `activation` between them (none after the last).
+
+    (..., in) -> (..., features[-1]). Submodules are named layer_0, layer_1, ...
+    """
+
+    features: Sequence[int]
+    activation: str = "relu"
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x):
+        act = ACTIVATIONS[self.activation]
+        for i, width in enumerate(self.features):
+            x = Linear(width, self.compute_dtype, name=f"layer_{i}")(x)
+            if i + 1 < len(self.features):
+                x = act(x)
+        return x
+
+
+class FeedForward(nn.Module):
+    """Transformer FFN: Linear(ff) -> exact GELU -> dropout -> Linear(dim). (..., D) -> (..., D)."""
+
+    ff_dim: int
+    dropout: float = 0.0
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool = True):
+        h = gelu(Linear(self.ff_dim, self.compute_dtype, name="linear_in")(x))
+        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        return Linear(x.shape[-1], self.compute_dtype, name="linear_out")(h)

@@ -1,0 +1,82 @@
+"""Multi-layer LSTM with PyTorch's gate layout (i, f, g, o; two biases), via lax.scan.
+
+c' = f*c + i*g, h' = o*tanh(c'); sigmoid on i, f, o and tanh on g. Zero initial state;
+the encoding is the top layer's output at the last step. Several independent stacks
+(the ego LSTM and the shared agent LSTM) advance in one scan, and every layer advances in
+the same step, so the sequential depth is the history length, not layers x stacks x steps.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+from dtpp_jax.model.layers import add_last, dtype_of, matmul, torch_uniform
+
+
+class LSTMWeights(nn.Module):
+    """Creates the weights of a `num_layers`-layer LSTM with `hidden` units.
+
+    Params per layer k: w_ih_l{k} (in, 4H), w_hh_l{k} (H, 4H), b_ih_l{k}, b_hh_l{k} (4H,),
+    gate blocks ordered i, f, g, o along the 4H axis (PyTorch's weight_ih_l{k} transposed).
+    __call__() -> tuple of (w_ih, w_hh, b_ih, b_hh) per layer.
+    """
+
+    input_dim: int
+    hidden: int
+    num_layers: int
+
+    @nn.compact
+    def __call__(self):
+        init = torch_uniform(self.hidden)
+        layers = []
+        for k in range(self.num_layers):
+            fan_in = self.input_dim if k == 0 else self.hidden
+            layers.append((self.param(f"w_ih_l{k}", init, (fan_in, 4 * self.hidden)),
+                           self.param(f"w_hh_l{k}", init, (self.hidden, 4 * self.hidden)),
+                           self.param(f"b_ih_l{k}", init, (4 * self.hidden,)),
+                           self.param(f"b_hh_l{k}", init, (4 * self.hidden,))))
+        return tuple(layers)
+
+
+def _cell(gates, c):
+    """One LSTM update from pre-activation gates (B, 4H) and cell (B, H)."""
+    i, f, g, o = jnp.split(gates, 4, axis=-1)
+    c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+    return jax.nn.sigmoid(o) * jnp.tanh(c), c
+
+
+def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
+              compute_dtype: str = "float32") -> list[jax.Array]:
+    """Run several LSTM stacks over their sequences in one scan.
+
+    stacks[s]: the layer tuples from LSTMWeights; inputs[s]: (B_s, T, F_s) float32, the same
+    T for all. Returns [(B_s, H) top-layer output at the last step for each stack].
+    """
+    cdt = dtype_of(compute_dtype)
+    # Layer 0's input projection does not depend on the recurrence: one matmul for all steps.
+    projected = [jnp.swapaxes(add_last(matmul(x, layers[0][0], cdt), layers[0][2]), 0, 1)
+                 for layers, x in zip(stacks, inputs)]  # (T, B_s, 4H)
+
+    def step(state, xs):
+        new_state = []
+        for layers, x_proj, layer_states in zip(stacks, xs, state):
+            below, new_layers = None, []
+            for k, ((w_ih, w_hh, b_ih, b_hh), (h, c)) in enumerate(zip(layers, layer_states)):
+                if k == 0:
+                    gates = x_proj + add_last(matmul(h, w_hh, cdt), b_hh)
+                else:
+                    gates = add_last(matmul(below, w_ih, cdt), b_ih) + add_last(
+                        matmul(h, w_hh, cdt), b_hh)
+                h, c = _cell(gates, c)
+                new_layers.append((h, c))
+                below = h
+            new_state.append(tuple(new_layers))
+        return tuple(new_state), None
+
+    init = tuple(tuple((jnp.zeros((x.shape[0], layers[0][1].shape[0]), jnp.float32),) * 2
+                       for _ in layers) for layers, x in zip(stacks, inputs))
+    final, _ = jax.lax.scan(step, init, tuple(projected))
+    return [layer_states[-1][0] for layer_states in final]

@@ -1,0 +1,22 @@
+"""drivable_area_compliance: 0 if any ego corner is >= margin (0.3 m) outside the drivable area."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dtpp_jax.sim.metrics import ego_geometry, map_queries
+from dtpp_jax.sim.metrics.types import MetricResult, Rollout
+from dtpp_jax.sim.sim_config import SimConfig
+
+
+def corner_outside_distances(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
+    """(T, 4) m: how far each ego corner lies outside the drivable area (0 inside)."""
+    corners = ego_geometry.ego_corners(rollout, cfg=cfg)
+    return jax.vmap(jax.vmap(lambda p: map_queries.distance_outside_drivable(p, rollout.map)))(corners)
+
+
+def drivable_area_compliance(rollout: Rollout, *, cfg: SimConfig = SimConfig()) -> MetricResult:
+    """1 if every corner stays within `drivable_margin` of the drivable area, else 0."""
+    outside = corner_outside_distances(rollout, cfg=cfg)
+    value = jnp.where(jnp.any(outside >= cfg.metrics.drivable_margin), 0.0, 1.0)
+    return MetricResult(value=value, valid=jnp.array(True))

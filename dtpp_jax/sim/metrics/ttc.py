@@ -1,0 +1,59 @@
+"""time_to_collision_within_bound: 1 if the time to collision exceeds 0.95 s at every step.
+
+At each step the ego box and the relevant objects move at constant velocity for
+t = 0.1 .. 2.9 s; the first overlap gives the TTC (inf without one). Relevant: valid, not
+overlapping the ego now, and either ahead (within 30 deg of the ego heading) or not behind
+(within 150 deg) while the ego is not within one lane or is in an intersection.
+TTC is inf while the ego speed <= 0.005 m/s and 0 at a step with an at-fault collision.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dtpp_jax.sim import geometry
+from dtpp_jax.sim.metrics import collisions, ego_geometry, map_queries
+from dtpp_jax.sim.metrics.types import MetricResult, Rollout
+from dtpp_jax.sim.sim_config import SimConfig
+
+
+def time_to_collision(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
+    """(T,) s: TTC per step (inf when none within the horizon)."""
+    metrics = cfg.metrics
+    boxes = ego_geometry.ego_boxes(rollout, cfg=cfg)  # (T, 5)
+    velocity = ego_geometry.ego_velocity(rollout)  # (T, 2)
+    object_boxes = jnp.swapaxes(ego_geometry.object_boxes(rollout), 0, 1)  # (T, N, 5)
+    object_velocity = jnp.swapaxes(rollout.objects[..., 3:5], 0, 1)  # (T, N, 2)
+    events = collisions.collision_events(rollout, cfg=cfg)
+    loose = ~ego_geometry.ego_within_one_lane(rollout, cfg=cfg) | jax.vmap(
+        lambda p: map_queries.in_intersection(p, rollout.map))(boxes[:, :2])
+    angle = jax.vmap(jax.vmap(geometry.angle_between, in_axes=(None, 0)))(
+        boxes[:, 2], object_boxes[..., :2] - boxes[:, None, :2])  # (T, N)
+    ahead = angle < jnp.deg2rad(metrics.ttc_ahead_deg)
+    not_behind = angle <= jnp.deg2rad(metrics.ttc_behind_deg)
+    relevant = (rollout.objects_valid.T & ~events.overlap.T
+                & (ahead | (not_behind & loose[:, None])))
+    times = metrics.dt * jnp.arange(1, metrics.ttc_horizon_steps + 1, dtype=jnp.float32)  # (K,)
+    first = jax.vmap(_first_overlap_time, in_axes=(0, 0, 0, 0, 0, None))(
+        boxes, velocity, object_boxes, object_velocity, relevant, times)
+    moving = jnp.abs(rollout.ego[:, 3]) > metrics.ttc_stopped_speed
+    ttc = jnp.where(moving, first, jnp.inf)
+    return jnp.where(jnp.any(events.at_fault, axis=0), 0.0, ttc)
+
+
+def _first_overlap_time(box, velocity, object_boxes, object_velocity, relevant, times):
+    """First projection time (s) at which the ego box (5,) overlaps a relevant object, or inf."""
+    def at_time(t):
+        ego = box.at[:2].add(velocity * t)
+        moved = object_boxes.at[:, :2].add(object_velocity * t)
+        return jnp.any(jax.vmap(geometry.boxes_overlap, in_axes=(None, 0))(ego, moved) & relevant)
+
+    hit = jax.vmap(at_time)(times)  # (K,)
+    return jnp.where(jnp.any(hit), times[jnp.argmax(hit)], jnp.inf)
+
+
+def time_to_collision_within_bound(rollout: Rollout, *,
+                                   cfg: SimConfig = SimConfig()) -> MetricResult:
+    """1 if TTC > ttc_bound (0.95 s) at every step, else 0. Always valid."""
+    value = jnp.where(jnp.all(time_to_collision(rollout, cfg=cfg) > cfg.metrics.ttc_bound), 1.0, 0.0)
+    return MetricResult(value=value, valid=jnp.array(True))

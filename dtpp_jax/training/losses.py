@@ -1,0 +1,96 @@
+"""Training losses: prediction on the truth-closest branch, IRL cross-entropy, auxiliaries.
+
+All functions are for one scene (vmap over the batch). Shapes: M branches, A agents,
+T steps of the stage (30 or 80), all in the ego frame (metres, radians).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class BranchLabel:
+    """The branch closest to the recorded ego future at the stage's last step.
+
+    index: () int32 branch index; valid: () bool, False when no valid branch ends within
+    the label distance (the sample is then masked out of prediction and IRL losses);
+    distance: () f32 metres from that branch's end point to the truth (inf when none).
+    """
+
+    index: jax.Array
+    valid: jax.Array
+    distance: jax.Array
+
+
+def closest_branch(branches: jax.Array, branch_valid: jax.Array, ego_future: jax.Array,
+                   ego_future_valid: jax.Array, *, max_distance: float) -> BranchLabel:
+    """Label = valid branch whose end point (x, y) is closest to the truth at the same step.
+
+    branches: (M, T, >=2) ego trajectories; branch_valid: (M,) bool;
+    ego_future: (>=T, >=2) truth; ego_future_valid: (>=T,) bool.
+    """
+    last = branches.shape[1] - 1
+    distance = jnp.linalg.norm(branches[:, last, :2] - ego_future[last, :2], axis=-1)
+    distance = jnp.where(branch_valid, distance, jnp.inf)
+    index = jnp.argmin(distance).astype(jnp.int32)
+    best = distance[index]
+    valid = ego_future_valid[last] & (best <= max_distance)
+    return BranchLabel(index=index, valid=valid, distance=best)
+
+
+def smooth_l1(error: jax.Array, beta: float) -> jax.Array:
+    """Elementwise Huber-style smooth L1 (PyTorch's definition)."""
+    abs_error = jnp.abs(error)
+    return jnp.where(abs_error < beta, 0.5 * error**2 / beta, abs_error - 0.5 * beta)
+
+
+def wrap_angle(angle: jax.Array) -> jax.Array:
+    """Wrap radians to (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of `values` where `mask` (broadcastable) is True; 0 when nothing is valid."""
+    mask = jnp.broadcast_to(mask, values.shape).astype(values.dtype)
+    return jnp.sum(values * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def trajectory_smooth_l1(prediction: jax.Array, truth: jax.Array, valid: jax.Array, *,
+                         beta: float) -> jax.Array:
+    """Masked mean smooth L1 over (x, y, heading); heading errors are wrapped.
+
+    prediction, truth: (..., 3); valid: (...) bool.
+    """
+    error = prediction - truth
+    error = error.at[..., 2].set(wrap_angle(error[..., 2]))
+    return masked_mean(smooth_l1(error, beta), valid[..., None])
+
+
+def prediction_loss(predictions: jax.Array, label: BranchLabel, agents_future: jax.Array,
+                    agents_future_valid: jax.Array, *, beta: float) -> jax.Array:
+    """Smooth L1 of the agents' futures predicted for the label branch.
+
+    predictions: (M, A_pred, T, 3); agents_future: (A, >=T, 3); agents_future_valid: (A, >=T).
+    """
+    num_agents, steps = predictions.shape[1], predictions.shape[2]
+    predicted = predictions[label.index]
+    return trajectory_smooth_l1(predicted, agents_future[:num_agents, :steps],
+                                agents_future_valid[:num_agents, :steps], beta=beta)
+
+
+def irl_cross_entropy(scores: jax.Array, branch_valid: jax.Array, label: BranchLabel, *,
+                      masked_logit: float) -> jax.Array:
+    """Max-entropy IRL loss: -log softmax(scores)[label] over the valid branches.
+
+    scores: (M,) (higher is better); invalid branches get a finite `masked_logit` so the
+    softmax stays NaN-free.
+    """
+    logits = jnp.where(branch_valid, scores, masked_logit)
+    return jax.nn.logsumexp(logits) - logits[label.index]
+
+
+def cost_weight_penalty(weights: jax.Array) -> jax.Array:
+    """Mean squared cost weights (keeps the learned weights from drifting)."""
+    return jnp.mean(jnp.square(weights))

@@ -1,0 +1,271 @@
+"""Train DTPP: one jitted step (tree expansion + prediction + IRL loss + AdamW update).
+
+    python -m train.train --config configs/cpu.py --data data/sumo --workdir runs/cpu \
+        [--val DIR] [--steps N] [--resume] [--set model.dim=64 --set optim.learning_rate=1e-3]
+
+Writes to the workdir: metrics.jsonl (one JSON object per logged step, "split" train/val),
+checkpoints/ (orbax, atomic, with the config and data index), curves.png, and TensorBoard
+event files when tensorboardX is installed. Runs data-parallel over all local devices
+(Mesh + NamedSharding over the batch axis); multi-host when JAX_COORDINATOR_ADDRESS,
+JAX_NUM_PROCESSES and JAX_PROCESS_ID are set (jax.distributed).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
+
+import configs
+from dtpp_jax import model
+from dtpp_jax.config import Config, replace, to_dict
+from dtpp_jax.data import shards
+from dtpp_jax.training.optim import make_optimizer
+from dtpp_jax.training.step import make_eval_step, make_train_step
+from train import checkpoint
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RunOptions:
+    """Loop settings that are not part of the model/experiment config."""
+
+    steps: int = 0  # 0 = epochs from the config
+    eval_every: int = 200
+    checkpoint_every: int = 200
+    log_every: int = 10
+    val_batches: int = 8
+    time_limit_s: float = 0.0  # 0 = none; stop (and checkpoint) after this wall time
+
+
+def init_state(cfg: Config, optimizer, key) -> dict:
+    """Training state pytree: params, optimizer state, step counter, base key."""
+    init_key, run_key = jax.random.split(key)
+    params = model.init_params(init_key, cfg)
+    return {"params": params, "opt_state": optimizer.init(params),
+            "step": jnp.zeros((), jnp.int32), "key": run_key}
+
+
+def data_mesh() -> Mesh:
+    """A 1-D mesh over every device (all hosts), axis 'data'."""
+    return Mesh(np.asarray(jax.devices()), ("data",))
+
+
+def compile_step(cfg: Config, optimizer, mesh: Mesh):
+    """The jitted, donated, data-parallel train step and an eval step."""
+    replicated = NamedSharding(mesh, PartitionSpec())
+    batched = NamedSharding(mesh, PartitionSpec("data"))
+    step = jax.jit(make_train_step(cfg, optimizer),
+                   in_shardings=(replicated, replicated, batched, replicated),
+                   out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1))
+    evaluate = jax.jit(make_eval_step(cfg), in_shardings=(replicated, batched, replicated),
+                       out_shardings=replicated)
+    return step, evaluate, batched
+
+
+def maybe_init_distributed() -> None:
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") and os.environ.get("JAX_NUM_PROCESSES"):
+        jax.distributed.initialize()
+
+
+class MetricsLog:
+    """metrics.jsonl (+ TensorBoard when tensorboardX is importable)."""
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / "metrics.jsonl"
+        self.writer = None
+        try:
+            from tensorboardX import SummaryWriter
+
+            self.writer = SummaryWriter(str(workdir / "tensorboard"))
+        except ImportError:
+            pass
+
+    def write(self, step: int, split: str, metrics: dict[str, Any]) -> None:
+        row = {"step": step, "split": split, "time": time.time(),
+               **{k: float(v) for k, v in metrics.items()}}
+        with self.path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.writer is not None:
+            for k, v in metrics.items():
+                self.writer.add_scalar(f"{split}/{k}", float(v), step)
+
+    def truncate_after(self, step: int) -> None:
+        """Drop rows logged after `step` (a resumed run rewrites them)."""
+        if not self.path.exists():
+            return
+        rows = [line for line in self.path.read_text().splitlines()
+                if line and json.loads(line)["step"] <= step]
+        self.path.write_text("".join(r + "\n" for r in rows))
+
+
+def evaluate_split(evaluate, params, dataset, batch_size: int, max_batches: int, key,
+                   sharding) -> dict[str, float]:
+    """Mean of eval metrics over the first `max_batches` batches (fixed order)."""
+    totals: dict[str, float] = {}
+    count = 0
+    for b, batch in enumerate(shards.batches(dataset, batch_size, seed=0, epoch=0)):
+        if b >= max_batches:
+            break
+        metrics = jax.device_get(evaluate(params, jax.device_put(batch, sharding), key))
+        for k, v in metrics.items():
+            totals[k] = totals.get(k, 0.0) + float(v)
+        count += 1
+    return {k: v / max(count, 1) for k, v in totals.items()}
+
+
+def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = None,
+          resume: bool = False, options: RunOptions = RunOptions()) -> dict:
+    """Run training; returns the final train/val metrics. See the module docstring."""
+    maybe_init_distributed()
+    workdir_path = Path(workdir)
+    workdir_path.mkdir(parents=True, exist_ok=True)
+    train_set = shards.load_split(data_dir, "train", scene_cfg=cfg.scene)
+    val_set = _load_val(val_dir or data_dir, cfg)
+    batch_size = cfg.optim.batch_size
+    mesh = data_mesh()
+    if batch_size % mesh.size:
+        raise ValueError(f"batch size {batch_size} is not divisible by {mesh.size} devices")
+    steps_per_epoch = max(len(train_set) // batch_size, 1)
+    total_steps = options.steps or cfg.optim.max_steps or cfg.optim.epochs * steps_per_epoch
+    optimizer = make_optimizer(cfg.optim, steps_per_epoch)
+    step_fn, eval_fn, batch_sharding = compile_step(cfg, optimizer, mesh)
+    mngr = checkpoint.manager(workdir_path / "checkpoints")
+    state = init_state(cfg, optimizer, jax.random.PRNGKey(cfg.seed))
+    log = MetricsLog(workdir_path)
+    record = {"config": to_dict(cfg), "data_index": train_set.index, "data_dir": str(data_dir)}
+    start = 0
+    if resume and checkpoint.latest_step(mngr) is not None:
+        abstract = jax.eval_shape(lambda: state)
+        state, _ = checkpoint.restore(mngr, abstract)
+        start = int(state["step"])
+        log.truncate_after(start)
+        print(f"resumed from step {start} in {mngr.directory}")
+    elif not resume and log.path.exists():
+        log.path.unlink()
+    (workdir_path / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    started, last = time.perf_counter(), {}
+    params, opt_state = state["params"], state["opt_state"]
+    progress = tqdm(total=total_steps, initial=start, desc=f"train {cfg.name}", unit="step")
+    step, out_of_time = start, False
+    while step < total_steps:
+        epoch, offset = divmod(step, steps_per_epoch)
+        for batch in shards.batches(train_set, batch_size, seed=cfg.seed, epoch=epoch,
+                                    start_batch=offset):
+            key = jax.random.fold_in(state["key"], step)
+            params, opt_state, metrics = step_fn(params, opt_state,
+                                                 jax.device_put(batch, batch_sharding), key)
+            step += 1
+            progress.update(1)
+            if step % options.log_every == 0 or step == total_steps:
+                last = jax.device_get(metrics)
+                log.write(step, "train", last)
+                progress.set_postfix(loss=f"{float(last['loss']):.3f}")
+            if val_set is not None and (step % options.eval_every == 0 or step == total_steps):
+                val = evaluate_split(eval_fn, params, val_set, batch_size, options.val_batches,
+                                     jax.random.PRNGKey(0), batch_sharding)
+                log.write(step, "val", val)
+                last = {**last, **{f"val/{k}": v for k, v in val.items()}}
+            out_of_time = (options.time_limit_s > 0
+                           and time.perf_counter() - started > options.time_limit_s)
+            if step % options.checkpoint_every == 0 or step == total_steps or out_of_time:
+                state = {"params": params, "opt_state": opt_state,
+                         "step": jnp.asarray(step, jnp.int32), "key": state["key"]}
+                checkpoint.save(mngr, step, state, {**record, "step": step})
+            if step >= total_steps or out_of_time:
+                break
+        if out_of_time:
+            print(f"time limit reached after {step} steps")
+            break
+    progress.close()
+    plot_curves(log.path, workdir_path / "curves.png")
+    return {k: float(v) for k, v in last.items()}
+
+
+def _load_val(directory: str, cfg: Config):
+    try:
+        return shards.load_split(directory, "val", scene_cfg=cfg.scene)
+    except ValueError as err:
+        if "no samples in split" in str(err):
+            print(f"note: {directory} has no validation split; skipping validation")
+            return None
+        raise
+
+
+def plot_curves(metrics_path: Path, out_png: Path) -> None:
+    """Training / validation curves of the main metrics as one PNG."""
+    if not metrics_path.exists():
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
+    names = ["loss", "stage1/irl_accuracy", "plan/ade", "prediction/ade"]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2))
+    for ax, name in zip(axes, names):
+        for split, style in (("train", "-"), ("val", "o-")):
+            pts = [(r["step"], r[name]) for r in rows if r["split"] == split and name in r
+                   and math.isfinite(r[name])]
+            if pts:
+                ax.plot(*zip(*pts), style, label=split, markersize=3)
+        ax.set_title(name)
+        ax.set_xlabel("step")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", required=True, help="preset name or configs/<name>.py")
+    parser.add_argument("--data", required=True, help="data set folder (train.make_data)")
+    parser.add_argument("--val", help="validation data set folder (default: --data's val split)")
+    parser.add_argument("--workdir", required=True)
+    parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument("--steps", type=int, default=0)
+    parser.add_argument("--eval-every", type=int, default=200)
+    parser.add_argument("--checkpoint-every", type=int, default=200)
+    parser.add_argument("--log-every", type=int, default=10)
+    parser.add_argument("--time-limit", type=float, default=0.0, help="minutes (0 = none)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override, e.g. --set optim.batch_size=8 (repeatable)")
+    return parser.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    cfg = configs.load(args.config)
+    overrides = {}
+    for item in args.set:
+        if "=" not in item:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        overrides[key] = value
+    return replace(cfg, **overrides)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    cfg = config_from_args(args)
+    options = RunOptions(steps=args.steps, eval_every=args.eval_every,
+                         checkpoint_every=args.checkpoint_every, log_every=args.log_every,
+                         time_limit_s=args.time_limit * 60)
+    final = train(cfg, args.data, args.workdir, val_dir=args.val, resume=args.resume,
+                  options=options)
+    print(json.dumps(final, indent=2))
+
+
+if __name__ == "__main__":
+    main()
