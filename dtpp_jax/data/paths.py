@@ -21,7 +21,7 @@ for nuPlan feature files, the world frame in the closed-loop simulator):
      lane centre line (the ego's offset plus how long the join takes to reach the lane);
    curvature: sum of |curvature| (1/m) over the 0.1 m samples of the first `COST_WINDOW_M`
      (ten times the total turning in rad), which penalises abrupt joins.
-   The cheapest join is kept per chain.
+   The cheapest join is kept per chain (a chain that ends within 5 m of the ego gives none).
 5. Paths of at least `MIN_PATH_LENGTH_M` are kept when any exists; geometric duplicates are
    dropped; the P = scene_cfg.num_paths cheapest remain, resampled at planner_cfg.path_spacing
    into (P, S, 4) [x, y, yaw, curvature] with a prefix validity mask. Missing rows are padding
@@ -559,21 +559,26 @@ def _pack(kept: list[tuple[float, np.ndarray]], scene_cfg: SceneConfig,
     return ReferencePaths(paths=paths, valid=valid, cost=cost, length_m=length)
 
 
+STATIC_OBSTACLE_SPEED = 0.5  # m/s
+
+
 def build_reference_paths(scene, *, scene_cfg: SceneConfig,
                           planner_cfg: PlannerConfig) -> ReferencePaths:
     """Reference paths of one unbatched nuPlan Scene (ego frame, ego at the origin).
 
     Route lanes (scene.route_lanes with route_lanes_valid) are the start candidates and are
     preferred at forks; scene.lanes add connectivity beyond the route (copies of route lanes
-    are dropped); successors are rebuilt geometrically. Obstacles are the valid agents'
-    present positions (scene.agents_past[:, -1, :2]).
+    are dropped); successors are rebuilt geometrically. Obstacles are the valid agents that
+    stand still at t = 0 (speed < STATIC_OBSTACLE_SPEED; moving traffic is the predictor's
+    business, and the ScenarioNet converter uses the same rule).
     Returns ReferencePaths (P, S) per scene_cfg.
     """
     route = _valid_lines(scene.route_lanes, scene.route_lanes_valid)
     copies = _copies(scene.lanes, scene.lanes_valid, scene.route_lanes, scene.route_lanes_valid)
     lanes = _valid_lines(np.asarray(scene.lanes)[~copies], np.asarray(scene.lanes_valid)[~copies])
-    agents = np.asarray(scene.agents_past, np.float64)[:, -1, :2]
-    obstacles = agents[np.asarray(scene.agents_valid, bool)]
+    present = np.asarray(scene.agents_past, np.float64)[:, -1]
+    still = np.hypot(present[:, 3], present[:, 4]) < STATIC_OBSTACLE_SPEED
+    obstacles = present[np.asarray(scene.agents_valid, bool) & still, :2]
     ego = np.asarray(scene.ego_past, np.float64)[-1, :3]
     route_ids = list(range(len(route)))
     return build_paths_from_polylines(route + lanes, None, route_ids, ego, obstacles,

@@ -32,9 +32,11 @@ the layouts of dtpp_jax.scene (REFERENCE.md section 1):
 - Route: the lanes the ego's recorded *future* drives along (plus their recorded left/right
   neighbours), like nuPlan's route roadblocks. It uses the future: training and offline
   evaluation only. Route lanes (10 x 50) are cut and resampled like lanes.
-- Reference paths: dtpp_jax.data.paths.build_paths_from_polylines over the drivable lanes,
-  with recorded successors (`exit_lanes`/`entry_lanes`) or, where a map has none, successors
-  rebuilt from geometry (dtpp_jax.data.connectivity).
+- Reference paths: dtpp_jax.data.paths.build_paths_from_polylines over the drivable lanes
+  within 130 m, with recorded successors (`exit_lanes`/`entry_lanes`) or, where a map has
+  none, successors rebuilt from geometry (dtpp_jax.data.connectivity); the route lanes are the
+  start candidates; obstacles are the stationary (< 0.5 m/s) vehicles and the cones/barriers
+  observed at t0.
 - Speed limit: the route lane under the ego at t0 (`speed_limit_kmh` / `speed_limit_mph`, Waymo
   only: nuScenes files carry a placeholder 100 km/h), else planner_cfg.default_speed_limit.
 """
@@ -486,23 +488,34 @@ def _moving_vehicles(tracks: _Tracks, t0: int, future_steps: int) -> list[str]:
 def scenario_samples(scenario: Mapping | PreparedScenario, *, ego_id: str | None = None,
                      start_index: int | None = None, scene_cfg: SceneConfig = SceneConfig(),
                      planner_cfg: PlannerConfig = PlannerConfig(), all_vehicles: bool = False,
-                     stride: int = 10, min_future_steps: int | None = None,
-                     build_paths: bool = True, rear_axle_offset_m: float = REAR_AXLE_OFFSET_M,
+                     stride: int = 10, stride_s: float | None = None,
+                     min_future_steps: int | None = None, build_paths: bool = True,
+                     rear_axle_offset_m: float = REAR_AXLE_OFFSET_M,
                      source: str = "scenario") -> list[Sample]:
     """Cut validated Samples from one scenario (see the module docstring for every rule).
 
     Args: see `sample_windows` for ego_id, start_index, all_vehicles, stride (steps) and
-      min_future_steps; build_paths: build reference paths (else all paths invalid).
+      min_future_steps; stride_s: the stride in seconds instead (wins when given);
+      build_paths: build reference paths (else all paths invalid).
     Returns: list of Samples, shapes from scene_cfg (ego frame at t0, float32).
     """
     prep = scenario if isinstance(scenario, PreparedScenario) else prepare_scenario(
         scenario, source=source)
     windows, _ = sample_windows(prep, scene_cfg=scene_cfg, ego_id=ego_id,
                                 start_index=start_index, all_vehicles=all_vehicles,
-                                stride=stride, min_future_steps=min_future_steps)
+                                stride=_stride_steps(stride, stride_s, scene_cfg),
+                                min_future_steps=min_future_steps)
     return [cut_sample(prep, w, scene_cfg=scene_cfg, planner_cfg=planner_cfg,
                        build_paths=build_paths, rear_axle_offset_m=rear_axle_offset_m)
             for w in windows]
+
+
+def _stride_steps(stride: int, stride_s: float | None, cfg: SceneConfig) -> int:
+    if stride_s is None:
+        return int(stride)
+    if not stride_s > 0:
+        raise ValueError(f"stride_s must be > 0 seconds, got {stride_s}")
+    return max(int(round(stride_s / cfg.dt)), 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -723,7 +736,7 @@ def _resample(xy: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
     points = np.stack([np.interp(targets, along, xy[:, 0]),
                        np.interp(targets, along, xy[:, 1])], axis=-1)
     under = np.clip(np.searchsorted(along, targets, side="right") - 1, 0, len(seg) - 1)
-    return points, np.arctan2(seg[under, 1], seg[under, 0])
+    return points, paths.wrap_angle(np.arctan2(seg[under, 1], seg[under, 0]))
 
 
 def _crosswalk_features(polygons: list[np.ndarray], frame: _Frame, cfg: SceneConfig
@@ -826,8 +839,9 @@ class ScenarioNetReport:
 def load_scenarionet_dir(directory: str | os.PathLike, *, scene_cfg: SceneConfig = SceneConfig(),
                          planner_cfg: PlannerConfig = PlannerConfig(),
                          all_vehicles: bool = False, stride: int = 10,
-                         min_future_steps: int | None = None, build_paths: bool = True,
-                         verbose: bool = False) -> tuple[list[Sample], ScenarioNetReport]:
+                         stride_s: float | None = None, min_future_steps: int | None = None,
+                         build_paths: bool = True, verbose: bool = False
+                         ) -> tuple[list[Sample], ScenarioNetReport]:
     """Samples of every `*.pkl` under `directory` (recursively, sorted).
 
     A file that is unsafe, unreadable or breaks the layout (or gives a sample that fails
@@ -843,8 +857,10 @@ def load_scenarionet_dir(directory: str | os.PathLike, *, scene_cfg: SceneConfig
     for file in sorted(directory.rglob("*.pkl")):
         try:
             prep = prepare_scenario(load_scenario(file), source=str(file))
-            windows, reason = sample_windows(prep, scene_cfg=scene_cfg, all_vehicles=all_vehicles,
-                                             stride=stride, min_future_steps=min_future_steps)
+            windows, reason = sample_windows(
+                prep, scene_cfg=scene_cfg, all_vehicles=all_vehicles,
+                stride=_stride_steps(stride, stride_s, scene_cfg),
+                min_future_steps=min_future_steps)
             cut = [cut_sample(prep, w, scene_cfg=scene_cfg, planner_cfg=planner_cfg,
                               build_paths=build_paths) for w in windows]
         except ValueError as err:  # format, unsafe and corrupt pickle errors, failed validation

@@ -15,8 +15,9 @@ from flax import struct
 
 from dtpp_jax.config import Config
 from dtpp_jax.model.cost import (CostNet, collision_feature, cost_from_features, ego_features,
-                                 interaction_inputs)
+                                 interaction_motion)
 from dtpp_jax.model.decoder import Decoder, EgoHead
+from dtpp_jax.model.initialization import initialise
 from dtpp_jax.model.encoder import Encoder, sinusoidal_encoding, token_validity, zeroed_inputs
 
 
@@ -65,31 +66,45 @@ def _rngs(dropout_key):
     return {} if dropout_key is None else {"dropout": dropout_key}
 
 
-def init_params(key, cfg: Config) -> dict:
-    """Fresh parameters for `cfg` (plain pytree, see the module docstring)."""
+def param_shapes(cfg: Config) -> dict:
+    """The params structure for `cfg` as jax.ShapeDtypeStruct leaves (no compilation)."""
     s, m = cfg.scene, cfg.model
-    encoder, decoder, ego_head_net, cost_net = _modules(cfg)
-    keys = jax.random.split(key, 4)
-    constants = {"lane_pe": jnp.asarray(sinusoidal_encoding(s.lane_points, m.dim)),
-                 "crosswalk_pe": jnp.asarray(sinusoidal_encoding(s.crosswalk_points, m.dim))}
     lane_tokens = s.num_lanes * s.lane_points // m.map_chunk
     cross_tokens = s.num_crosswalks * s.crosswalk_points // m.map_chunk
     num_tokens = 1 + s.num_agents + lane_tokens + cross_tokens
     a, dim = m.num_predicted_agents, m.dim
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     mask = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.bool_)  # noqa: E731
-    # lazy_init evaluates the forward pass abstractly: only the initializers run.
-    enc = encoder.lazy_init(keys[0], f32(s.history_steps, 7), f32(s.num_agents, s.history_steps, 11),
-                            f32(s.num_lanes, s.lane_points, 7),
-                            f32(s.num_crosswalks, s.crosswalk_points, 3),
-                            f32(s.lane_points, dim), f32(s.crosswalk_points, dim), mask(num_tokens))
-    dec = decoder.lazy_init(keys[1], f32(a, dim), f32(a, 3), mask(a), f32(num_tokens, dim),
-                            mask(num_tokens), f32(1, m.steps_per_token, 6), mask(1))
-    head = ego_head_net.lazy_init(keys[2], f32(dim))
-    cost = cost_net.lazy_init(keys[3], f32(1, a, m.steps_per_token, 10), f32(dim))
-    trainable = {"encoder": enc["params"], "decoder": dec["params"], "ego_head": head["params"],
-                 "cost": cost["params"]}
-    return {"params": trainable, "constants": constants}
+    inputs = {
+        "encoder": (f32(s.history_steps, 7), f32(s.num_agents, s.history_steps, 11),
+                    f32(s.num_lanes, s.lane_points, 7), f32(s.num_crosswalks, s.crosswalk_points, 3),
+                    f32(s.lane_points, dim), f32(s.crosswalk_points, dim), mask(num_tokens)),
+        "decoder": (f32(a, dim), f32(a, 3), mask(a), f32(num_tokens, dim), mask(num_tokens),
+                    f32(1, m.steps_per_token, 6), mask(1)),
+        "ego_head": (f32(dim),),
+        "cost": (f32(1, a, m.steps_per_token, 5), f32(a, 5), mask(a), f32(dim)),
+    }
+    modules = dict(zip(("encoder", "decoder", "ego_head", "cost"), _modules(cfg)))
+
+    def abstract_init(args):
+        key = jax.random.PRNGKey(0)  # abstract only: no value is computed
+        return {name: modules[name].init(key, *args[name])["params"] for name in modules}
+
+    return {"params": jax.eval_shape(abstract_init, inputs),
+            "constants": {"lane_pe": f32(s.lane_points, dim),
+                          "crosswalk_pe": f32(s.crosswalk_points, dim)}}
+
+
+def init_params(key, cfg: Config) -> dict:
+    """Fresh parameters for `cfg` (plain pytree, see the module docstring).
+
+    Host-side and deterministic in `key` (raw or typed PRNG key); call it outside jit/vmap.
+    """
+    s, m = cfg.scene, cfg.model
+    constants = {"lane_pe": jnp.asarray(sinusoidal_encoding(s.lane_points, m.dim)),
+                 "crosswalk_pe": jnp.asarray(sinusoidal_encoding(s.crosswalk_points, m.dim))}
+    # Structure from abstract evaluation, values from numpy (see initialization.py).
+    return {"params": initialise(param_shapes(cfg)["params"], key), "constants": constants}
 
 
 def count_params(params) -> int:
@@ -177,12 +192,11 @@ def branch_cost(params, encoding: Encoding, scene, ego_tree, predictions, branch
     m = cfg.model
     _, attributes, agent_valid = _agent_inputs(scene, cfg)
     ego_tree = ego_tree.astype(jnp.float32)
-    interaction = interaction_inputs(ego_tree, predictions, attributes, agent_valid,
-                                     dt=cfg.scene.dt)
+    motion = interaction_motion(ego_tree, predictions, dt=cfg.scene.dt)
     weight_input = (jnp.ones((m.dim,), jnp.float32) if m.cost_weights == "constant"
                     else encoding.tokens[0])
     latent, weights = _modules(cfg)[3].apply({"params": params["params"]["cost"]},
-                                             interaction, weight_input)
+                                             motion, attributes, agent_valid, weight_input)
     if weights_override is not None:
         weights = jnp.asarray(weights_override, jnp.float32)
     if collision_weight_override is not None:

@@ -15,7 +15,7 @@ import numpy as np
 from flax import linen as nn
 
 from dtpp_jax.model.layers import (FeedForward, LayerNorm, Linear, add_last, dtype_of, einsum,
-                                   matmul, xavier_uniform)
+                                   matmul, torch_uniform)
 
 
 def split_heads(x, num_heads: int):
@@ -84,17 +84,15 @@ class SplitQueryLinear(nn.Module):
     @nn.compact
     def __call__(self, agent, tree):
         fan_in = agent.shape[-1]
-        kernel = self.param("kernel", xavier_uniform(fan_in, self.features),
-                            (fan_in, self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
+        bias = self.param("bias", torch_uniform(fan_in), (self.features,))
         cdt = dtype_of(self.compute_dtype)
         return matmul(agent, kernel, cdt), add_last(matmul(tree, kernel, cdt), bias)
 
 
-# probs_fn(q_agent (A, H, dh), q_tree (M, n, H, dh), keys) -> attention weights (any layout)
-# mix_fn(weights, values) -> (A, M, n, H, dh)
-ProbsFn = Callable[..., jax.Array]
-MixFn = Callable[..., jax.Array]
+# attend(q_agent (A, H, dh), q_tree (M, n, H, dh), keys, values, dropout, deterministic)
+#   -> (A, M, n, H, dh); `dropout` maps attention weights to dropped-out weights.
+AttendFn = Callable[..., jax.Array]
 
 
 class CrossAttentionBlock(nn.Module):
@@ -102,10 +100,9 @@ class CrossAttentionBlock(nn.Module):
     out = LN2(a + FFN(a)).
 
     The query is agent token + tree token (projected apart, see SplitQueryLinear); the
-    attention pattern is supplied by `probs_fn` / `mix_fn` (scene tokens or per-branch
-    causal ego tokens). Keys/values are projected once per call from `memory` (..., D).
-    __call__(agent (A, D), tree (M, n, D), memory, probs_fn, mix_fn, deterministic)
-      -> (A, M, n, D).
+    attention pattern is supplied by `attend` (scene tokens, or per-branch causal ego
+    tokens). Keys/values are projected once per call from `memory` (..., D).
+    __call__(agent (A, D), tree (M, n, D), memory, attend, deterministic) -> (A, M, n, D).
     """
 
     num_heads: int
@@ -114,8 +111,7 @@ class CrossAttentionBlock(nn.Module):
     compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, agent, tree, memory, probs_fn: ProbsFn, mix_fn: MixFn,
-                 deterministic: bool = True):
+    def __call__(self, agent, tree, memory, attend: AttendFn, deterministic: bool = True):
         dim = agent.shape[-1]
         cdt = self.compute_dtype
         scale = np.float32(1.0 / np.sqrt(dim // self.num_heads))
@@ -124,9 +120,10 @@ class CrossAttentionBlock(nn.Module):
         q_tree = split_heads(q_tree, self.num_heads) * scale
         keys = split_heads(Linear(dim, cdt, name="key")(memory), self.num_heads)
         values = split_heads(Linear(dim, cdt, name="value")(memory), self.num_heads)
-        probs = probs_fn(q_agent, q_tree, keys)
-        probs = nn.Dropout(self.dropout)(probs, deterministic=deterministic)
-        mixed = merge_heads(mix_fn(probs, values))
+        weights_dropout = nn.Dropout(self.dropout)
+        mixed = merge_heads(attend(q_agent, q_tree, keys, values,
+                                   lambda p: weights_dropout(p, deterministic=deterministic),
+                                   deterministic))
         attended = LayerNorm(name="norm_1")(Linear(dim, cdt, name="out")(mixed))
         ff = FeedForward(self.ff_dim, self.dropout, cdt, name="ffn")(attended, deterministic)
         return LayerNorm(name="norm_2")(attended + ff)

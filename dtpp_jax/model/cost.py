@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
-from dtpp_jax.model.layers import MLP
+from dtpp_jax.model.layers import MLP, add_last, dtype_of, matmul, torch_uniform
 
 EGO_FEATURE_NAMES = ("speed", "acceleration", "jerk", "lateral_acceleration")
 
@@ -41,13 +41,13 @@ def ego_features(ego_tree, *, dt: float = 0.1):
     ], axis=-1)
 
 
-def interaction_inputs(ego_tree, predictions, agent_attributes, agent_valid, *, dt: float = 0.1):
-    """Per branch, agent and step the 10 interaction values the latent MLP reads.
+def interaction_motion(ego_tree, predictions, *, dt: float = 0.1):
+    """Per branch, agent and step the 5 motion values the latent MLP reads.
 
-    ego_tree (M, T, 6); predictions (M, A, T, 3) agent (x, y, heading); agent_attributes
-    (A, 5) present length, width, is_vehicle, is_pedestrian, is_bicycle; agent_valid (A,).
-    Returns (M, A, T, 10): [dx cos r, dy sin r, r, (vx_a - v cos yaw) cos r,
-    (vy_a - v sin yaw) sin r, attributes], r = wrap(heading_a - yaw), zero for invalid agents.
+    ego_tree (M, T, 6) [x, y, yaw, v, a, kappa]; predictions (M, A, T, 3) agent
+    (x, y, heading). Returns (M, A, T, 5): [dx cos r, dy sin r, r, (vx_a - v cos yaw) cos r,
+    (vy_a - v sin yaw) sin r], r = wrap(heading_a - yaw), d = agent - ego, agent velocity =
+    diff(xy) / dt with the first value repeated (the reference's non-rotational values).
     """
     ego = ego_tree[:, None]  # (M, 1, T, 6)
     relative_yaw = predictions[..., 2] - ego[..., 2]
@@ -57,8 +57,16 @@ def interaction_inputs(ego_tree, predictions, agent_attributes, agent_valid, *, 
     agent_vx = _first_repeated_diff(predictions[..., 0], dt)
     agent_vy = _first_repeated_diff(predictions[..., 1], dt)
     ego_vx, ego_vy = ego[..., 3] * jnp.cos(ego[..., 2]), ego[..., 3] * jnp.sin(ego[..., 2])
-    motion = jnp.stack([dx * cos_r, dy * sin_r, relative_yaw, (agent_vx - ego_vx) * cos_r,
-                        (agent_vy - ego_vy) * sin_r], axis=-1)  # (M, A, T, 5)
+    return jnp.stack([dx * cos_r, dy * sin_r, relative_yaw, (agent_vx - ego_vx) * cos_r,
+                      (agent_vy - ego_vy) * sin_r], axis=-1)
+
+
+def interaction_inputs(ego_tree, predictions, agent_attributes, agent_valid, *, dt: float = 0.1):
+    """The full 10 interaction values per branch, agent and step (M, A, T, 10):
+    interaction_motion (5) then agent_attributes (A, 5) (length, width, is_vehicle,
+    is_pedestrian, is_bicycle), all zero for invalid agents (agent_valid (A,) bool).
+    """
+    motion = interaction_motion(ego_tree, predictions, dt=dt)
     attributes = jnp.broadcast_to(agent_attributes[None, :, None, :],
                                   motion.shape[:3] + agent_attributes.shape[-1:])
     values = jnp.concatenate([motion, attributes], axis=-1)
@@ -86,22 +94,70 @@ def cost_from_features(ego_feats, latent_feats, collision, weights, collision_we
     return linear + collision_weight * collision
 
 
+class PartsLinear(nn.Module):
+    """A Linear layer on the concatenation of `parts` without building it:
+    concat(parts) @ W + b = sum_i parts[i] @ W[rows_i] + b, so a part that is constant
+    along some axes (shape 1 there) is projected once and broadcast.
+
+    __call__(parts: same-rank arrays (..., F_i), broadcastable) -> (..., features).
+    Params kernel (sum F_i, features), bias (features,), as Linear.
+    """
+
+    features: int
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, parts):
+        fan_in = sum(p.shape[-1] for p in parts)
+        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
+        bias = self.param("bias", torch_uniform(fan_in), (self.features,))
+        cdt, start, total = dtype_of(self.compute_dtype), 0, None
+        for part in parts:
+            term = matmul(part, kernel[start:start + part.shape[-1]], cdt)
+            total, start = term if total is None else total + term, start + part.shape[-1]
+        return add_last(total, bias)
+
+
+class MaxPooledLinear(nn.Module):
+    """max over axis 1 of (x @ W + b), computed as max(x @ W) + b (exact: adding a constant
+    is monotone). __call__(x (M, A, T, F)) -> (M, T, features). Params as Linear.
+    """
+
+    features: int
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x):
+        fan_in = x.shape[-1]
+        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
+        bias = self.param("bias", torch_uniform(fan_in), (self.features,))
+        projected = matmul(x, kernel, dtype_of(self.compute_dtype))
+        # Keeps XLA:CPU from fusing the reduction into the matmul (3-4x slower when fused).
+        projected = jax.lax.optimization_barrier(projected)
+        return add_last(jnp.max(projected, axis=1), bias)
+
+
 class CostNet(nn.Module):
     """Learned parts of the cost.
 
-    __call__(interaction (M, A, T, 10), weight_input (D,)) ->
+    __call__(motion (M, A, T, 5), attributes (A, 5), agent_valid (A,), weight_input (D,)) ->
       (latent (M, L) in (0, 1), weights (W,) softplus), W = 4 + L (+ 1 if the collision
-      weight is learned: then it is the last entry).
+      weight is learned: then it is the last entry). The interaction MLP reads
+      [motion, attributes] * agent_valid (see interaction_inputs); invalid agents still
+      take part in the max over agents with the MLP of a zero vector, as in the reference.
     """
 
     cfg: ModelConfig
 
     @nn.compact
-    def __call__(self, interaction, weight_input):
+    def __call__(self, motion, attributes, agent_valid, weight_input):
         c = self.cfg
-        per_step = MLP((c.cost_hidden, c.interaction_dim), "relu", c.compute_dtype,
-                       name="interaction_encoder")(interaction)  # (M, A, T, I)
-        pooled = jnp.mean(jnp.max(per_step, axis=1), axis=1)  # max over agents, mean over time
+        keep = agent_valid.astype(motion.dtype)
+        hidden = PartsLinear(c.cost_hidden, c.compute_dtype, name="interaction_encoder_0")(
+            [motion * keep[None, :, None, None], (attributes * keep[:, None])[None, :, None, :]])
+        per_step = MaxPooledLinear(c.interaction_dim, c.compute_dtype,
+                                   name="interaction_encoder_1")(jax.nn.relu(hidden))  # (M, T, I)
+        pooled = jnp.mean(per_step, axis=1)  # (after the max over agents) mean over time
         latent = jax.nn.sigmoid(MLP((c.cost_hidden, c.num_latent_features), "elu",
                                     c.compute_dtype, name="interaction_decoder")(pooled))
         raw = MLP((c.cost_hidden, num_cost_weights(cfg=c)), "elu", c.compute_dtype,

@@ -30,18 +30,63 @@ def time_token_count(steps: int, *, cfg: ModelConfig) -> int:
 
 def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, mask_value,
                           compute_dtype=jnp.float32):
-    """Weights of every (agent, branch, time) query over the scene tokens.
+    """Weights of every (agent, branch, time) query over the scene tokens, heads first.
 
     q_agent (A, H, dh), q_tree (M, n, H, dh), keys (N, H, dh); logits are the sum of the
     two parts' logits (the query projection is linear). A query attends to valid scene
     tokens if its branch is valid; invalid branches get uniform weights.
-    Returns (A, M, n, H, N) float32.
+    Returns (H, A, M, n, N) float32 (heads first, so the value mix is one batched matmul).
     """
-    agent_logits = einsum("ahd,khd->ahk", q_agent, keys, compute_dtype)
-    tree_logits = einsum("mnhd,khd->mnhk", q_tree, keys, compute_dtype)
-    logits = agent_logits[:, None, None] + tree_logits[None]
-    mask = branch_valid[None, :, None, None, None] & scene_valid[None, None, None, None, :]
+    agent_logits = einsum("ahd,khd->hak", q_agent, keys, compute_dtype)
+    tree_logits = einsum("mnhd,khd->hmnk", q_tree, keys, compute_dtype)
+    logits = agent_logits[:, :, None, None] + tree_logits[:, None]
+    mask = branch_valid[None, None, :, None, None] & scene_valid[None, None, None, None, :]
     return masked_softmax(logits, mask, mask_value)
+
+
+def scene_attention_mix(probs, values, compute_dtype=jnp.float32):
+    """probs (H, A, M, n, N) x values (N, H, dh) -> (A, M, n, H, dh)."""
+    heads, agents, branches, steps, keys = probs.shape
+    mixed = einsum("hqk,hkd->qhd", jnp.reshape(probs, (heads, agents * branches * steps, keys)),
+                   jnp.transpose(values, (1, 0, 2)), compute_dtype)
+    return jnp.reshape(mixed, (agents, branches, steps, heads, values.shape[-1]))
+
+
+def factorised_scene_attention(q_agent, q_tree, keys, values, *, scene_valid, branch_valid,
+                               compute_dtype=jnp.float32):
+    """Scene attention of every (agent, branch, time) query without materialising the
+    (A, M, n, H, N) weights; equals scene_attention_mix(scene_attention_probs(...)).
+
+    The logits are a sum agent part + tree part, so the softmax numerator factorises:
+    exp(la + lt) = exp(la) * exp(lt) (each stabilised by its own max over valid keys).
+    Then out[a, q] = (et[q] @ (ea[a] * v)) / (et[q] @ ea[a]): per head, one (M*n, N) x
+    (N, A*(dh+1)) matmul. Invalid branches get the uniform mean of all values, as the
+    reference's fully masked rows do. (The normaliser could only underflow if the two
+    parts' logit margins summed to > ~87 on every valid key; it is floored, not NaN.)
+    Shapes: q_agent (A, H, dh), q_tree (M, n, H, dh), keys/values (N, H, dh),
+    scene_valid (N,), branch_valid (M,). Returns (A, M, n, H, dh) float32.
+    """
+    agents, heads, head_dim = q_agent.shape
+    branches, steps = q_tree.shape[:2]
+    num_keys = keys.shape[0]
+    valid = scene_valid[None, None, :]
+    agent_logits = jnp.where(valid, einsum("ahd,khd->hak", q_agent, keys, compute_dtype), -1e30)
+    tree_logits = jnp.where(valid, jnp.reshape(einsum("mnhd,khd->hmnk", q_tree, keys,
+                                                      compute_dtype),
+                                               (heads, branches * steps, num_keys)), -1e30)
+    agent_exp = jnp.exp(agent_logits - jnp.max(agent_logits, -1, keepdims=True)) * valid
+    tree_exp = jnp.exp(tree_logits - jnp.max(tree_logits, -1, keepdims=True))  # (H, Q, N)
+    values_by_head = jnp.transpose(values, (1, 0, 2)).astype(jnp.float32)  # (H, N, dh)
+    extended = jnp.concatenate([agent_exp[..., None] * values_by_head[:, None],
+                                agent_exp[..., None]], axis=-1)  # (H, A, N, dh + 1)
+    extended = jnp.reshape(jnp.transpose(extended, (0, 2, 1, 3)),
+                           (heads, num_keys, agents * (head_dim + 1)))
+    sums = einsum("hqk,hkc->hqc", tree_exp, extended, compute_dtype)
+    sums = jnp.reshape(sums, (heads, branches, steps, agents, head_dim + 1))
+    mixed = sums[..., :head_dim] / jnp.maximum(sums[..., head_dim:], 1e-30)
+    mixed = jnp.transpose(mixed, (3, 1, 2, 0, 4))  # (A, M, n, H, dh)
+    uniform = jnp.mean(values.astype(jnp.float32), axis=0)[None, None, None]  # (1, 1, 1, H, dh)
+    return jnp.where(branch_valid[None, :, None, None, None], mixed, uniform)
 
 
 def branch_causal_probs(q_agent, q_tree, keys, valid, *, mask_value, compute_dtype=jnp.float32):
@@ -116,18 +161,25 @@ class Decoder(nn.Module):
             return CrossAttentionBlock(c.num_heads, c.ff_dim, c.dropout, c.compute_dtype,
                                        name=name)
 
-        scene_out = block("scene_block")(
-            agent_tokens, tree, scene_tokens,
-            lambda qa, qt, k: scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
-                                                    branch_valid=branch_valid,
-                                                    mask_value=c.mask_value, compute_dtype=cdt),
-            lambda p, v: einsum("amnhk,khd->amnhd", p, v, cdt), deterministic)
+        def attend_scene(qa, qt, k, v, dropout, deterministic):
+            if deterministic:  # eval: the factorised form, no (A, M, n, H, N) weights
+                return factorised_scene_attention(qa, qt, k, v, scene_valid=scene_valid,
+                                                  branch_valid=branch_valid, compute_dtype=cdt)
+            probs = scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
+                                          branch_valid=branch_valid, mask_value=c.mask_value,
+                                          compute_dtype=cdt)
+            return scene_attention_mix(dropout(probs), v, cdt)
+
         per_branch = jax.vmap(lambda qa, qt, k, ok: branch_causal_probs(
             qa, qt, k, ok, mask_value=c.mask_value, compute_dtype=cdt), in_axes=(None, 0, 0, 0))
-        ego_out = block("ego_block")(
-            agent_tokens, tree, time_tokens,
-            lambda qa, qt, k: per_branch(qa, qt, k, branch_valid),
-            lambda p, v: einsum("mathj,mjhd->amthd", p, v, cdt), deterministic)
+
+        def attend_ego(qa, qt, k, v, dropout, deterministic):
+            probs = dropout(per_branch(qa, qt, k, branch_valid))  # (M, A, n, H, n)
+            return einsum("mathj,mjhd->amthd", probs, v, cdt)
+
+        scene_out = block("scene_block")(agent_tokens, tree, scene_tokens, attend_scene,
+                                         deterministic)
+        ego_out = block("ego_block")(agent_tokens, tree, time_tokens, attend_ego, deterministic)
         self.sow("intermediates", "scene_decoding", scene_out)
         self.sow("intermediates", "ego_condition_decoding", ego_out)
         if c.axis_attention:

@@ -80,11 +80,6 @@ def torch_uniform(scale_dim: int):
     return uniform_init(1.0 / np.sqrt(scale_dim))
 
 
-def xavier_uniform(fan_in: int, fan_out: int):
-    """Glorot uniform for a (fan_in, fan_out) kernel."""
-    return uniform_init(float(np.sqrt(6.0 / (fan_in + fan_out))))
-
-
 class Linear(nn.Module):
     """Dense layer: (..., in) -> (..., features); params kernel (in, features), bias (features,)."""
 

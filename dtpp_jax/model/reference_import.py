@@ -86,7 +86,8 @@ def parameter_map(cfg: Config) -> list[tuple[str, str, str]]:
            + _block("decoder/ego_block", "decoder/ego_condition_decoder")
            + _mlp("decoder/trajectory_head", "decoder/agent_traj_decoder.traj_decoder", (0, 2))
            + _mlp("ego_head/mlp", "decoder/ego_traj_decoder", (0, 2))
-           + _mlp("cost/interaction_encoder", "decoder/scorer.interaction_feature_encoder", (0, 2))
+           + _linear("cost/interaction_encoder_0", "decoder/scorer.interaction_feature_encoder.0")
+           + _linear("cost/interaction_encoder_1", "decoder/scorer.interaction_feature_encoder.2")
            + _mlp("cost/interaction_decoder", "decoder/scorer.interaction_feature_decoder", (0, 2))
            + _mlp("cost/weights_mlp", "decoder/scorer.weights_decoder", (0, 2)))
     return enc + dec
@@ -142,10 +143,10 @@ def import_reference_state(state: Any, *, cfg: Config = Config()) -> dict:
     weights belong to (defaults = the reference sizes). Raises KeyError naming a missing
     or unexpected key and ValueError naming a key with a wrong shape or non-finite values.
     """
-    from dtpp_jax.model.api import init_params
+    from dtpp_jax.model.api import param_shapes
 
     state = load_state(state)
-    template = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
+    template = param_shapes(cfg)
     flat_template = {"/".join(str(k.key) for k in path): leaf for path, leaf
                      in jax.tree_util.tree_flatten_with_path(template["params"])[0]}
     rows = parameter_map(cfg)

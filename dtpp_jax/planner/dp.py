@@ -59,7 +59,7 @@ def tree_dp(first_scores: jax.Array, first_valid: jax.Array, second_scores: jax.
         best_complete = _masked_argmax(node_values, node_valid)
         best_alone = _masked_argmax(first_scores, first_valid)
         best_node = jnp.where(any_complete, best_complete, best_alone)
-        best_child = jnp.where(has_child[best_node],
+        best_child = jnp.where(node_valid[best_node],
                                _masked_argmax(second_scores, is_child[best_node]), NO_CHILD)
     return TreeChoice(best_node=best_node, best_child=best_child.astype(jnp.int32),
                       node_values=node_values, node_valid=node_valid)

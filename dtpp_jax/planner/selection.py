@@ -115,3 +115,22 @@ def _round_robin_priority(valid: jax.Array, num_speeds: int) -> jax.Array:
     rank = jnp.sum((earlier[None] & valid[:, None, :]).astype(jnp.int32), axis=-1)
     parent = jnp.arange(num_parents, dtype=jnp.int32)[:, None]
     return rank * num_parents + parent
+
+
+def force_keep(kept_index: jax.Array, kept_valid: jax.Array, node: jax.Array,
+               enabled: jax.Array, nodes_valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Make sure stage-1 node `node` is among the kept ones (teacher forcing).
+
+    If `enabled`, the node is valid and it is not kept yet, it replaces the last (worst)
+    kept slot; otherwise nothing changes.
+    Args: kept_index (K,) int32; kept_valid (K,) bool; node () int32 stage-1 row;
+      enabled () bool; nodes_valid (M1,) bool stage-1 validity.
+    Returns: kept_index (K,), kept_valid (K,).
+    """
+    node = jnp.asarray(node, jnp.int32)
+    present = jnp.any((kept_index == node) & kept_valid)
+    replace = jnp.asarray(enabled, jnp.bool_) & nodes_valid[node] & ~present
+    last = kept_index.shape[0] - 1
+    kept_index = kept_index.at[last].set(jnp.where(replace, node, kept_index[last]))
+    kept_valid = kept_valid.at[last].set(kept_valid[last] | replace)
+    return kept_index, kept_valid

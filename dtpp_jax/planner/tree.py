@@ -17,6 +17,7 @@ from dtpp_jax.config import PlannerConfig
 from dtpp_jax.planner.branches import Branches, first_stage_branches, second_stage_candidates
 from dtpp_jax.planner.dp import NO_CHILD, tree_dp
 from dtpp_jax.planner.sampler import num_steps_for
+from dtpp_jax.planner.selection import force_keep as force_keep_node
 from dtpp_jax.planner.selection import masked_top_k, select_children
 
 ScoreFn = Callable[[jax.Array, jax.Array], tuple[jax.Array, Any]]
@@ -46,7 +47,8 @@ class TreeOutput:
     Fields:
       first_stage: Branches, traj (M1, 30, 6).
       first_scores: (M1,) f32 stage-1 scores; first_aux: pytree from score_stage1_fn.
-      kept_index: (K,) int32 stage-1 rows kept by masked top-k (best first).
+      kept_index: (K,) int32 stage-1 rows kept by masked top-k (best first; a node
+        kept by force_keep takes the last slot).
       kept_valid: (K,) bool.
       second_stage: Branches, traj (M, 80, 6), parent indexes the K kept nodes.
       second_scores: (M,) f32; second_aux: pytree from score_stage2_fn.
@@ -77,8 +79,9 @@ class TreeOutput:
 
 def expand_tree(score_stage1_fn: ScoreFn, score_stage2_fn: ScoreFn, paths: jax.Array,
                 paths_valid: jax.Array, v0: Any, a0: Any, speed_limit: Any, *,
-                cfg: PlannerConfig, key: jax.Array | None = None,
-                prune: bool = True) -> TreeOutput:
+                cfg: PlannerConfig, key: jax.Array | None = None, prune: bool = True,
+                first: Branches | None = None,
+                force_keep: tuple[Any, Any] | None = None) -> TreeOutput:
     """Build, score and solve the two-stage tree of one scene (vmap over scenes).
 
     Args:
@@ -87,12 +90,20 @@ def expand_tree(score_stage1_fn: ScoreFn, score_stage2_fn: ScoreFn, paths: jax.A
       v0, a0: () ego speed (m/s) and acceleration (m/s^2) at t = 0; speed_limit: () m/s.
       key: PRNG key for cfg.child_selection == 'gumbel'.
       prune: keep the top cfg.keep_nodes stage-1 nodes; False keeps all M1 (ablation).
+      first: stage-1 Branches already computed by `first_stage_branches` from the same
+        inputs (the training step finds its label first); None computes them.
+      force_keep: (node () int32 stage-1 row, enabled () bool): teacher forcing; when
+        enabled the node is kept (in the last kept slot if top-k missed it).
     Returns: TreeOutput.
     """
-    first = first_stage_branches(paths, paths_valid, v0, a0, speed_limit, cfg=cfg)
+    if first is None:
+        first = first_stage_branches(paths, paths_valid, v0, a0, speed_limit, cfg=cfg)
     first_scores, first_aux = score_stage1_fn(first.traj, first.valid)
     num_kept = cfg.keep_nodes if prune else first.valid.shape[0]
     kept_index, kept_valid = masked_top_k(first_scores, first.valid, num_kept)
+    if force_keep is not None:
+        kept_index, kept_valid = force_keep_node(kept_index, kept_valid, *force_keep,
+                                                 first.valid)
     second = second_stage_branches(paths, paths_valid, first.traj[kept_index], kept_valid,
                                    speed_limit, cfg=cfg, key=key)
     second_scores, second_aux = score_stage2_fn(second.traj, second.valid)

@@ -43,10 +43,19 @@ def boxes_overlap(box_a, box_b):
     Touching counts as overlap (like shapely's `intersects`); a zero length or width is
     allowed (a segment). Candidate axes are the two box axes of each rectangle.
     """
+    axes, reach = separating_axes(box_a, box_b)
+    return jnp.all(jnp.abs(axes @ (box_b[:2] - box_a[:2])) <= reach)
+
+
+def separating_axes(box_a, box_b):
+    """Candidate axes (4, 2) of two boxes (5,) and the summed half-extents (4,) along them.
+
+    The boxes overlap iff |axes @ (centre_b - centre_a)| <= reach on every axis; translating
+    either box keeps axes and reach, so moving boxes reuse them (time-to-collision).
+    """
     axes = jnp.stack([heading_vector(box_a[2]), heading_vector(box_a[2] + 0.5 * jnp.pi),
                       heading_vector(box_b[2]), heading_vector(box_b[2] + 0.5 * jnp.pi)])
-    offset = jnp.abs(axes @ (box_b[:2] - box_a[:2]))
-    return jnp.all(offset <= _projected_radius(box_a, axes) + _projected_radius(box_b, axes))
+    return axes, _projected_radius(box_a, axes) + _projected_radius(box_b, axes)
 
 
 def _projected_radius(box, axes):

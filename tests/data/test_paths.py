@@ -333,6 +333,21 @@ def test_nuplan_paths_start_at_ego_and_loader_fills_scene(nuplan_records):
     assert scene.paths_valid[0].sum() * SPACING >= P.MIN_PATH_LENGTH_M
 
 
+def test_nuplan_without_route_or_lanes(nuplan_records):
+    """No route: the map lanes near the ego serve; no lanes at all: the straight fallback."""
+    scene = nuplan_records[0].sample.scene
+    with_route = P.build_reference_paths(scene, scene_cfg=SCENE, planner_cfg=PLANNER)
+    no_route = scene.replace(route_lanes_valid=np.zeros_like(scene.route_lanes_valid))
+    ref = P.build_reference_paths(no_route, scene_cfg=SCENE, planner_cfg=PLANNER)
+    assert_well_formed(ref)
+    np.testing.assert_allclose(ref.paths[0, :600, :2], with_route.paths[0, :600, :2], atol=0.05)
+    bare = no_route.replace(lanes_valid=np.zeros_like(scene.lanes_valid))
+    ref = P.build_reference_paths(bare, scene_cfg=SCENE, planner_cfg=PLANNER)
+    assert_well_formed(ref)
+    assert ref.valid[:, 0].tolist() == [True, False, False]
+    np.testing.assert_allclose(ref.paths[0][ref.valid[0]][:, 1:3], 0.0, atol=1e-5)
+
+
 def test_path_building_speed(nuplan_records):
     """Well under 50 ms per scene (measured ~8-15 ms on the 2-core dev machine); the bound
     here is loose because the CPU is shared."""

@@ -2,6 +2,7 @@
 import os
 import pickle
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -67,7 +68,7 @@ class _RunsSubprocess:
 
 
 def _payloads(marker):
-    touch = ["python3", "-c", f"open({str(marker)!r}, 'w').write('ran')"]
+    touch = [sys.executable, "-c", f"open({str(marker)!r}, 'w').write('ran')"]
     return {
         "os.system": _RunsShell(f"echo ran > {marker}"),
         "subprocess": _RunsSubprocess(touch),

@@ -1,6 +1,5 @@
 """ScenarioNet scenarios -> Samples: synthetic scenes with known answers, the shared real
 scenes (Waymo native, Waymo converted, nuScenes), schema errors and the directory reader."""
-import dataclasses
 import pickle
 import time
 
@@ -188,6 +187,18 @@ def test_all_vehicles_adds_moving_vehicles_only():
         sn.scenario_samples(prep, ego_id="nobody")
 
 
+def test_stride_in_steps_or_seconds():
+    sd = synthetic(steps=131)  # t0 = 20 .. 50 have a full 8 s future
+    assert [w.t0 for w in sn.sample_windows(sn.prepare_scenario(sd), stride=10)[0]] == [
+        20, 30, 40, 50]
+    by_seconds = sn.scenario_samples(sd, stride_s=1.5, build_paths=False)
+    assert len(by_seconds) == 3  # t0 = 20, 35, 50: the ego's lane_b starts 20, 5, -10 m ahead
+    lane_b_start = [s.scene.route_lanes[1, 0, 0] for s in by_seconds]
+    np.testing.assert_allclose(lane_b_start[:2], [20 + REAR, 5 + REAR], atol=1e-3)
+    with pytest.raises(ValueError, match="stride_s"):
+        sn.scenario_samples(sd, stride_s=0.0)
+
+
 def test_geometric_successors_when_no_links_are_recorded():
     prep = sn.prepare_scenario(synthetic())
     index = {lane: k for k, lane in enumerate(prep.lanes.ids)}
@@ -302,10 +313,6 @@ def _world_to_ego(xy, origin, yaw):
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
-def _wrap(a):
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
-
-
 @pytest.fixture(scope="module")
 def real_samples():
     root = require(SCENARIONET_DIR)
@@ -335,8 +342,8 @@ def test_real_ego_future_matches_recorded_track(real_samples, name):
         expected = _world_to_ego(rear[fut], rear[t0], yaw[t0])
         ok = valid[fut]
         np.testing.assert_allclose(sample.truth.ego_future[ok, :2], expected[ok], atol=2e-3)
-        np.testing.assert_allclose(np.cos(sample.truth.ego_future[ok, 2] - (yaw[fut] - yaw[t0])[ok]),
-                                   1.0, atol=1e-5)
+        turn = sample.truth.ego_future[ok, 2] - (yaw[fut] - yaw[t0])[ok]
+        np.testing.assert_allclose(np.cos(turn), 1.0, atol=1e-5)
         assert np.all(np.abs(sample.truth.ego_future[:, 2]) <= np.pi)
         np.testing.assert_allclose(sample.scene.ego_past[-1, :3], 0.0, atol=1e-6)
         hist = np.arange(t0 - 20, t0 + 1)
@@ -419,6 +426,7 @@ def test_traffic_lights_carried():
         assert len(got) == count
         assert all(expected[lane] == col for lane, col in got.items())
     # In a sample, every lit lane row lies on the lane whose light it carries.
+    prep = sn.prepare_scenario(raw)
     samples = sn.scenario_samples(prep, all_vehicles=True, build_paths=False)
     lit_rows = 0
     for window, sample in zip(sn.sample_windows(prep, all_vehicles=True)[0], samples):

@@ -58,8 +58,8 @@ def test_tree_dp_matches_brute_force(num_nodes, num_leaves):
 def test_nodes_without_children_are_never_chosen_when_others_have_some():
     first = jnp.asarray([10.0, 0.0, -1.0])  # node 0 is best alone but has no child
     second = jnp.asarray([0.5, 2.0, 9.0])
-    out = tree_dp(first, jnp.asarray([True, True, True]), second,
-                  jnp.asarray([True, True, False]), jnp.asarray([1, 2, 0]))
+    out = jax.jit(tree_dp)(first, jnp.asarray([True, True, True]), second,
+                           jnp.asarray([True, True, False]), jnp.asarray([1, 2, 0]))
     assert int(out.best_node) == 2 and int(out.best_child) == 1  # -1 + 2 > 0 + 0.5
     np.testing.assert_array_equal(np.asarray(out.node_valid), [False, True, True])
 

@@ -63,13 +63,16 @@ def test_drop_rule_checks_the_last_index_against_the_valid_prefix(num_valid):
     # 10 m/s for 3 s: s_30 = 30 m -> last index 300 (or 299 after float32 rounding).
     path, valid = pad_paths([np.stack([np.arange(num_valid) * 0.1] + [np.zeros(num_valid)] * 3,
                                       axis=-1)], num_paths=1)
-    profile = sampler.profile_along_path(path[0], valid[0], 10.0, 0.0, 10.0, 0.0, tf=3.0,
-                                         num_steps=30, cfg=PlannerConfig())
+    cfg = PlannerConfig()
+    profile = jax.jit(lambda p, v: sampler.profile_along_path(p, v, 10.0, 0.0, 10.0, 0.0,
+                                                              tf=3.0, num_steps=30, cfg=cfg))(
+        path[0], valid[0])
     last = int(profile.raw_index[-1])
     assert last in (299, 300)
     assert bool(profile.returned) == (last <= num_valid - 1)
-    traj, ok = sampler.sample_along_path(path[0], valid[0], 10.0, 0.0, 10.0, 0.0, tf=3.0,
-                                         num_steps=30, cfg=PlannerConfig())
+    traj, ok = jax.jit(lambda p, v: sampler.sample_along_path(p, v, 10.0, 0.0, 10.0, 0.0,
+                                                              tf=3.0, num_steps=30, cfg=cfg))(
+        path[0], valid[0])
     assert traj.shape == (30, 6) and bool(ok) == bool(profile.returned)
     assert int(profile.index.max()) <= num_valid - 1  # reads stay on the valid prefix
 
@@ -78,12 +81,13 @@ def test_dynamic_limits_only_when_enabled():
     n = 1500
     tight_curve = np.stack([np.arange(n) * 0.1, np.zeros(n), np.zeros(n), np.full(n, 0.2)], -1)
     path, valid = pad_paths([tight_curve], num_paths=1)
-    args = (path[0], valid[0], 12.0, 0.0, 12.0, 0.0)
     on = dataclasses.replace(PlannerConfig(), dynamic_limits=True)
-    _, default_ok = sampler.sample_along_path(*args, tf=3.0, num_steps=30, cfg=PlannerConfig())
-    _, limited_ok = sampler.sample_along_path(*args, tf=3.0, num_steps=30, cfg=on)
-    _, slow_ok = sampler.sample_along_path(path[0], valid[0], 3.0, 0.0, 3.0, 0.0, tf=3.0,
-                                           num_steps=30, cfg=on)
+
+    def ok(v, cfg):
+        return jax.jit(lambda p, pv: sampler.sample_along_path(
+            p, pv, v, 0.0, v, 0.0, tf=3.0, num_steps=30, cfg=cfg)[1])(path[0], valid[0])
+
+    default_ok, limited_ok, slow_ok = ok(12.0, PlannerConfig()), ok(12.0, on), ok(3.0, on)
     assert bool(default_ok) and not bool(limited_ok) and bool(slow_ok)  # 0.2 * 144 > 3 m/s^2
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dtpp_jax.config import PlannerConfig
-from dtpp_jax.planner import Branches, masked_top_k, select_children, spread_order
+from dtpp_jax.planner import Branches, force_keep, masked_top_k, select_children, spread_order
 
 
 def python_top_k(scores, valid, k):
@@ -149,3 +149,19 @@ def test_gumbel_without_key_raises():
     pool = random_pool(np.random.default_rng(0))
     with pytest.raises(ValueError, match="needs a PRNG"):
         select_children(pool, cfg=cfg)
+
+
+def test_force_keep_replaces_the_worst_slot_only_when_needed():
+    scores = jnp.asarray([5.0, 4.0, 3.0, 2.0, 1.0, 0.0])
+    nodes_valid = jnp.asarray([True, True, True, True, True, False])
+    index, kept = masked_top_k(scores, nodes_valid, 3)
+    fn = jax.jit(lambda node, on: force_keep(index, kept, node, on, nodes_valid))
+    for node, on, expected in [(4, True, [0, 1, 4]), (4, False, [0, 1, 2]),
+                               (1, True, [0, 1, 2]), (5, True, [0, 1, 2])]:  # 5 is invalid
+        new_index, new_kept = fn(node, on)
+        np.testing.assert_array_equal(np.asarray(new_index), expected)
+        assert np.asarray(new_kept).all()
+    # With fewer valid nodes than slots the forced node fills an empty slot.
+    index, kept = masked_top_k(scores, jnp.asarray([True, False, False, True, False, False]), 3)
+    new_index, new_kept = force_keep(index, kept, 2, True, jnp.ones(6, bool))
+    assert int(new_index[2]) == 2 and np.asarray(new_kept).tolist() == [True, True, True]

@@ -7,7 +7,6 @@ Score 1 if m < 2 m, 0.5 if m < 6 m, else 0.
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from dtpp_jax.sim.metrics import map_queries
@@ -17,16 +16,12 @@ from dtpp_jax.sim.sim_config import SimConfig
 
 def lane_progress(rollout: Rollout):
     """(T,) m: per-step progress along the current lane (0 at t = 0 and outside lanes)."""
-    positions = rollout.ego[:, :2]
-
-    def step(previous, current):
-        now = map_queries.lane_projections(current, rollout.map)
-        before = map_queries.lane_projections(previous, rollout.map)
-        distance = jnp.where(now["inside"], now["distance"], jnp.inf)
-        lane = jnp.argmin(distance)
-        return jnp.where(jnp.any(now["inside"]), now["s"][lane] - before["s"][lane], 0.0)
-
-    increments = jax.vmap(step)(positions[:-1], positions[1:])
+    lanes = map_queries.lane_projections(rollout.ego[:, :2], rollout.map)  # (T, L) each
+    distance = jnp.where(lanes["inside"], lanes["distance"], jnp.inf)[1:]
+    lane = jnp.argmin(distance, axis=-1)[:, None]  # the current lane at steps 1 .. T-1
+    now = jnp.take_along_axis(lanes["s"][1:], lane, axis=-1)[:, 0]
+    before = jnp.take_along_axis(lanes["s"][:-1], lane, axis=-1)[:, 0]
+    increments = jnp.where(jnp.any(lanes["inside"][1:], axis=-1), now - before, 0.0)
     return jnp.concatenate([jnp.zeros((1,), increments.dtype), increments])
 
 

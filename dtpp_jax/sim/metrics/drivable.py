@@ -1,7 +1,6 @@
 """drivable_area_compliance: 0 if any ego corner is >= margin (0.3 m) outside the drivable area."""
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from dtpp_jax.sim.metrics import ego_geometry, map_queries
@@ -12,7 +11,9 @@ from dtpp_jax.sim.sim_config import SimConfig
 def corner_outside_distances(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
     """(T, 4) m: how far each ego corner lies outside the drivable area (0 inside)."""
     corners = ego_geometry.ego_corners(rollout, cfg=cfg)
-    return jax.vmap(jax.vmap(lambda p: map_queries.distance_outside_drivable(p, rollout.map)))(corners)
+    steps = corners.shape[0]
+    return map_queries.distance_outside_drivable(corners.reshape(steps * 4, 2),
+                                                 rollout.map).reshape(steps, 4)
 
 
 def drivable_area_compliance(rollout: Rollout, *, cfg: SimConfig = SimConfig()) -> MetricResult:

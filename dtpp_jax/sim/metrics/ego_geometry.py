@@ -34,9 +34,7 @@ def object_boxes(rollout: Rollout):
 
 def ego_within_one_lane(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
     """(T,) bool: all four ego corners lie in one lane or in lanes connected to it."""
-    connections = map_queries.lane_connections(rollout.map)
-    return jax.vmap(lambda c: map_queries.within_one_lane(c, rollout.map, connections))(
-        ego_corners(rollout, cfg=cfg))
+    return map_queries.within_one_lane(ego_corners(rollout, cfg=cfg), rollout.map)
 
 
 def overlaps(rollout: Rollout, *, cfg: SimConfig = SimConfig()):

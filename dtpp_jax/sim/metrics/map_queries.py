@@ -1,7 +1,8 @@
-"""Point queries on a MetricMap: lane membership, drivable-area distance, lane connectivity.
+"""Point-set queries on a MetricMap: lane membership, drivable-area distance, connectivity.
 
-All functions take one point (2,) or a few corners (4, 2) and the map (shapes in
-types.MetricMap); vmap them over time steps.
+Every query takes a set of points (P, 2) at once (the map's segment data are computed once,
+then broadcast over points and lanes), so a whole rollout is one call. Membership and
+drivable distances are plain elementwise work plus a min (no gathers), which XLA fuses.
 """
 from __future__ import annotations
 
@@ -15,30 +16,58 @@ from dtpp_jax.sim.metrics.types import MetricMap
 CONNECTION_DISTANCE = 0.5
 
 
-def lane_projections(point, lane_map: MetricMap):
-    """Projection of a point (2,) on every lane: dict of (L,) arrays (see project_to_polyline)
-    plus `half_width` (L,) m at the foot point and `inside` (L,) bool (within the half width)."""
-    projection = jax.vmap(geometry.project_to_polyline, in_axes=(None, 0, 0))(
-        point, lane_map.lane_centerlines, lane_map.lane_valid)
-    segment, fraction = projection["segment"], projection["fraction"]
+def _segment_terms(points, lane_map: MetricMap):
+    """Per point, lane and segment: foot parameter t and distance (P, L, S), FAR if unusable."""
+    lanes, valid = lane_map.lane_centerlines, lane_map.lane_valid
+    start, delta = lanes[:, :-1], lanes[:, 1:] - lanes[:, :-1]  # (L, S, 2)
+    length_sq = jnp.maximum(jnp.sum(delta * delta, axis=-1), 1e-12)  # (L, S)
+    usable = geometry.segments_valid(valid.T).T  # (L, S)
+    rel_x = points[:, 0, None, None] - start[None, :, :, 0]  # (P, L, S)
+    rel_y = points[:, 1, None, None] - start[None, :, :, 1]
+    t = jnp.clip((rel_x * delta[None, :, :, 0] + rel_y * delta[None, :, :, 1]) / length_sq[None], 0.0, 1.0)
+    distance = jnp.hypot(rel_x - t * delta[None, :, :, 0], rel_y - t * delta[None, :, :, 1])
+    return t, jnp.where(usable[None], distance, geometry.FAR)
+
+
+def lane_gaps(points, lane_map: MetricMap):
+    """(P, L) m: distance of each point (P, 2) beyond each lane's edge (<= 0: in the lane).
+
+    A point is in a lane when it lies within the (interpolated) half width of some segment.
+    """
+    t, distance = _segment_terms(points, lane_map)
     widths = lane_map.lane_half_widths
-    rows = jnp.arange(widths.shape[0])
-    half_width = widths[rows, segment] + fraction * (widths[rows, segment + 1] - widths[rows, segment])
-    projection["half_width"] = half_width
-    projection["inside"] = projection["distance"] <= half_width
-    return projection
+    half_width = widths[None, :, :-1] + t * (widths[None, :, 1:] - widths[None, :, :-1])
+    return jnp.min(distance - half_width, axis=-1)
 
 
-def distance_outside_drivable(point, lane_map: MetricMap):
-    """How far (m, >= 0) a point (2,) lies outside the drivable area (0 inside)."""
-    lanes = lane_projections(point, lane_map)
-    lane_gap = jnp.min(jnp.maximum(lanes["distance"] - lanes["half_width"], 0.0))
-    inside = jax.vmap(geometry.point_in_polygon, in_axes=(None, 0, 0))(
-        point, lane_map.drivable_polygons, lane_map.drivable_polygons_valid)
-    boundary = jax.vmap(geometry.distance_to_polygon_boundary, in_axes=(None, 0, 0))(
-        point, lane_map.drivable_polygons, lane_map.drivable_polygons_valid)
-    polygon_gap = jnp.min(jnp.where(inside, 0.0, boundary))
+def lane_projections(points, lane_map: MetricMap):
+    """Project points (P, 2) on every lane centreline (nearest segment per lane).
+
+    Returns dict of (P, L) arrays: `distance` (m, FAR for an unusable lane), `s` (arc length
+    of the foot point, m), `inside` (bool, the point is in the lane, see lane_gaps).
+    """
+    t, distance = _segment_terms(points, lane_map)
+    segment = jnp.argmin(distance, axis=-1)[..., None]  # (P, L, 1)
+    arclength = jax.vmap(geometry.polyline_arclength)(lane_map.lane_centerlines, lane_map.lane_valid)
+    seg_t = jnp.take_along_axis(t, segment, axis=-1)[..., 0]
+    near = jnp.take_along_axis(arclength[None], segment, axis=-1)[..., 0]
+    far = jnp.take_along_axis(arclength[None], segment + 1, axis=-1)[..., 0]
+    return {"distance": jnp.take_along_axis(distance, segment, axis=-1)[..., 0],
+            "s": near + seg_t * (far - near), "inside": lane_gaps(points, lane_map) <= 0.0}
+
+
+def distance_outside_drivable(points, lane_map: MetricMap):
+    """(P,) m: how far each point (P, 2) lies outside the drivable area (0 inside)."""
+    lane_gap = jnp.maximum(jnp.min(lane_gaps(points, lane_map), axis=-1), 0.0)
+    per_polygon = jax.vmap(jax.vmap(_polygon_gap, in_axes=(None, 0, 0)), in_axes=(0, None, None))
+    polygon_gap = jnp.min(per_polygon(points, lane_map.drivable_polygons,
+                                      lane_map.drivable_polygons_valid), axis=-1)
     return jnp.minimum(lane_gap, polygon_gap)
+
+
+def _polygon_gap(point, vertices, valid):
+    inside = geometry.point_in_polygon(point, vertices, valid)
+    return jnp.where(inside, 0.0, geometry.distance_to_polygon_boundary(point, vertices, valid))
 
 
 def lane_connections(lane_map: MetricMap):
@@ -49,20 +78,22 @@ def lane_connections(lane_map: MetricMap):
     ends = lane_map.lane_centerlines[rows, jnp.maximum(count - 1, 0)]
     end_to_start = jnp.linalg.norm(ends[:, None, :] - starts[None, :, :], axis=-1) <= CONNECTION_DISTANCE
     usable = count >= 2
-    linked = (end_to_start | end_to_start.T | jnp.eye(count.shape[0], dtype=bool))
+    linked = end_to_start | end_to_start.T | jnp.eye(count.shape[0], dtype=bool)
     return linked & usable[:, None] & usable[None, :]
 
 
-def within_one_lane(corners, lane_map: MetricMap, connections=None):
-    """() bool: every corner (4, 2) lies in one lane or a lane connected to it."""
-    if connections is None:
-        connections = lane_connections(lane_map)
-    inside = jax.vmap(lambda c: lane_projections(c, lane_map)["inside"])(corners)  # (4, L)
-    # covered[c, l]: corner c is in lane l or in a lane connected to l.
-    covered = jnp.any(inside[:, None, :] & connections[None, :, :], axis=-1)
-    return jnp.any(jnp.all(covered, axis=0))
+def within_one_lane(corners, lane_map: MetricMap):
+    """(T,) bool: all four corners (T, 4, 2) lie in one lane or in lanes connected to it."""
+    steps = corners.shape[0]
+    inside = lane_gaps(corners.reshape(steps * 4, 2), lane_map) <= 0.0
+    inside = inside.reshape(steps, 4, -1)  # (T, 4, L)
+    connections = lane_connections(lane_map).astype(jnp.float32)
+    # covered[t, c, l]: corner c is in lane l or in a lane connected to l.
+    covered = jnp.einsum("tcm,lm->tcl", inside.astype(jnp.float32), connections) > 0.0
+    return jnp.any(jnp.all(covered, axis=1), axis=-1)
 
 
-def in_intersection(point, lane_map: MetricMap):
-    """() bool: the point (2,) lies in an intersection lane."""
-    return jnp.any(lane_projections(point, lane_map)["inside"] & lane_map.lane_in_intersection)
+def in_intersection(points, lane_map: MetricMap):
+    """(P,) bool: each point (P, 2) lies in an intersection lane."""
+    inside = lane_gaps(points, lane_map) <= 0.0
+    return jnp.any(inside & lane_map.lane_in_intersection[None, :], axis=-1)

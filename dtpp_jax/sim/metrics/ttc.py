@@ -25,8 +25,8 @@ def time_to_collision(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
     object_boxes = jnp.swapaxes(ego_geometry.object_boxes(rollout), 0, 1)  # (T, N, 5)
     object_velocity = jnp.swapaxes(rollout.objects[..., 3:5], 0, 1)  # (T, N, 2)
     events = collisions.collision_events(rollout, cfg=cfg)
-    loose = ~ego_geometry.ego_within_one_lane(rollout, cfg=cfg) | jax.vmap(
-        lambda p: map_queries.in_intersection(p, rollout.map))(boxes[:, :2])
+    loose = (~ego_geometry.ego_within_one_lane(rollout, cfg=cfg)
+             | map_queries.in_intersection(boxes[:, :2], rollout.map))
     angle = jax.vmap(jax.vmap(geometry.angle_between, in_axes=(None, 0)))(
         boxes[:, 2], object_boxes[..., :2] - boxes[:, None, :2])  # (T, N)
     ahead = angle < jnp.deg2rad(metrics.ttc_ahead_deg)
@@ -42,13 +42,17 @@ def time_to_collision(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
 
 
 def _first_overlap_time(box, velocity, object_boxes, object_velocity, relevant, times):
-    """First projection time (s) at which the ego box (5,) overlaps a relevant object, or inf."""
-    def at_time(t):
-        ego = box.at[:2].add(velocity * t)
-        moved = object_boxes.at[:, :2].add(object_velocity * t)
-        return jnp.any(jax.vmap(geometry.boxes_overlap, in_axes=(None, 0))(ego, moved) & relevant)
+    """First projection time (s) at which the ego box (5,) overlaps a relevant object, or inf.
 
-    hit = jax.vmap(at_time)(times)  # (K,)
+    object_boxes (N, 5), object_velocity (N, 2), relevant (N,), times (K,) s.
+    """
+    axes, reach = jax.vmap(geometry.separating_axes, in_axes=(None, 0))(box, object_boxes)  # (N, 4, ...)
+    offset = object_boxes[:, :2] - box[None, :2]  # (N, 2)
+    closing = object_velocity - velocity[None, :]  # (N, 2)
+    along = jnp.einsum("nad,nd->na", axes, offset)  # (N, 4)
+    rate = jnp.einsum("nad,nd->na", axes, closing)
+    gap = jnp.abs(along[None] + rate[None] * times[:, None, None])  # (K, N, 4)
+    hit = jnp.any(jnp.all(gap <= reach[None], axis=-1) & relevant[None, :], axis=-1)  # (K,)
     return jnp.where(jnp.any(hit), times[jnp.argmax(hit)], jnp.inf)
 
 

@@ -1,0 +1,66 @@
+"""Shared benchmark helpers: timing (median over repeats after warm-up), machine facts,
+JSON output. Benchmarks are not tests: run them by hand, e.g. `python -m bench.bench_plan`."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def block(tree: Any) -> Any:
+    return jax.block_until_ready(tree)
+
+
+def time_call(fn: Callable[[], Any], *, repeats: int = 7, warmup: int = 2) -> dict:
+    """Median / min / max wall time (ms) of fn() (outputs blocked on) over `repeats` calls."""
+    for _ in range(warmup):
+        block(fn())
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        block(fn())
+        times.append((time.perf_counter() - start) * 1e3)
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times),
+            "repeats": repeats}
+
+
+def machine() -> dict:
+    """What the numbers were measured on."""
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f
+                        if line.startswith("model name")), "")
+    except OSError:
+        pass
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": sys.version.split()[0], "jax": jax.__version__,
+            "devices": [str(d) for d in jax.devices()], "loadavg": load}
+
+
+def matmul_peak(dtype=jnp.float32, *, shape=(2048, 2048, 2048), repeats: int = 5) -> dict:
+    """Jitted matmul throughput (GFLOP/s) at `shape` (m, k, n); bf16 accumulates in f32."""
+    m, k, n = shape
+    a = jnp.ones((m, k), dtype)
+    b = jnp.ones((k, n), dtype)
+    f = jax.jit(lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32))
+    timing = time_call(lambda: f(a, b), repeats=repeats)
+    return {"dtype": jnp.dtype(dtype).name, "shape": shape,
+            "gflops": 2 * m * k * n / (timing["median_ms"] * 1e-3) / 1e9, **timing}
+
+
+def emit(result: dict, path: str | None = None) -> None:
+    """Print the JSON result (and write it to `path` when given)."""
+    text = json.dumps(result, indent=2, default=float)
+    print(text)
+    if path:
+        with open(path, "w") as f:
+            f.write(text + "\n")
