@@ -42,7 +42,8 @@ def scenarionet_items(files: list[Path], writer: ShardWriter, scene_cfg: SceneCo
         try:
             scenario = load_scenario(file)
             samples = scenario_samples(scenario, scene_cfg=scene_cfg, planner_cfg=planner_cfg,
-                                       all_vehicles=all_vehicles, stride_s=stride_s)
+                                       all_vehicles=all_vehicles, stride_s=stride_s,
+                                       source=str(file))
         except (ValueError, KeyError, TypeError, OSError) as err:
             writer.skip(str(file), f"{type(err).__name__}: {err}")
             continue
@@ -54,7 +55,7 @@ def scenarionet_items(files: list[Path], writer: ShardWriter, scene_cfg: SceneCo
             yield scene_id, dataset, sample
 
 
-def build(args: argparse.Namespace) -> dict:
+def build(args: argparse.Namespace, extra: dict | None = None) -> dict:
     scene_cfg, planner_cfg = SceneConfig(), PlannerConfig()
     writer = ShardWriter(args.out, scene_cfg=scene_cfg, shard_size=args.shard_size,
                          val_fraction=args.val_fraction)
@@ -85,7 +86,7 @@ def build(args: argparse.Namespace) -> dict:
             writer.skip(scene_id, str(err))
     seconds = time.perf_counter() - started
     index = writer.close({"source": args.source, "inputs": len(files), "seconds": seconds,
-                          "samples_per_second": num / max(seconds, 1e-9)})
+                          "samples_per_second": num / max(seconds, 1e-9), **(extra or {})})
     print(f"{args.out}: {index['samples']} samples ({index['scenes']} scenes) from "
           f"{len(files)} inputs in {seconds:.1f} s; skipped {len(index['skipped'])}")
     for item in index["skipped"]:

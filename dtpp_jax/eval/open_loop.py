@@ -31,6 +31,7 @@ class OpenLoopConfig:
     prediction_horizons: tuple[float, ...] = (3.0, 8.0)
 
     def horizon_steps(self, horizons=None) -> tuple[int, ...]:
+        """Horizons (s; the score's by default) as step counts at `dt`."""
         return tuple(int(round(h / self.dt)) for h in (self.horizons if horizons is None else horizons))
 
 

@@ -2,12 +2,12 @@
 
 Everything is a pure function of fixed-shape arrays (vmappable, no jit inside).
 """
-from dtpp_jax.sim.bicycle import EgoState, bicycle_step, center_box, initial_state
+from dtpp_jax.sim.bicycle import EgoState, bicycle_step, center_box, initial_state, metric_row
 from dtpp_jax.sim.idm import AgentPaths, IDMAgents, agent_boxes, agents_from_boxes, idm_step
 from dtpp_jax.sim.sim_config import IDMConfig, MetricsConfig, SimConfig, TrackerConfig, VehicleConfig
 from dtpp_jax.sim.tracker import reference_from_plan, track_step, tracker_commands
 
-__all__ = ["EgoState", "bicycle_step", "center_box", "initial_state", "AgentPaths", "IDMAgents",
+__all__ = ["EgoState", "bicycle_step", "center_box", "initial_state", "metric_row", "AgentPaths", "IDMAgents",
            "agent_boxes", "agents_from_boxes", "idm_step", "IDMConfig", "MetricsConfig",
            "SimConfig", "TrackerConfig", "VehicleConfig", "reference_from_plan", "track_step",
            "tracker_commands"]

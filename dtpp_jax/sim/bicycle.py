@@ -79,3 +79,8 @@ def rear_axle_to_center_box(pose, *, cfg: VehicleConfig = VehicleConfig()):
     cx = pose[..., 0] + cfg.rear_axle_to_center * jnp.cos(pose[..., 2])
     cy = pose[..., 1] + cfg.rear_axle_to_center * jnp.sin(pose[..., 2])
     return geometry.make_box(cx, cy, pose[..., 2], cfg.length, cfg.width)
+
+
+def metric_row(state: EgoState):
+    """The state as a rollout row (..., 6) [x, y, yaw, v, accel, yaw_rate] (metrics.EGO_COLUMNS)."""
+    return jnp.stack([state.x, state.y, state.yaw, state.v, state.accel, state.yaw_rate], axis=-1)

@@ -36,6 +36,7 @@ from dtpp_jax.sim.world import SimScenario
 MAP_RADIUS_M = sn.MAP_RADIUS_M
 MISALIGNED_PENALTY_M = 1e4  # path samples heading away from the ego lose to aligned ones
 FAR = 1e9  # squared-distance stand-in for "not eligible" (finite: no inf arithmetic)
+RUN_SPARE = 8  # extra lane candidates whose runs are checked (see _lane_rows)
 
 
 @struct.dataclass
@@ -66,8 +67,8 @@ def log_ego_history(world: SimScenario, step, *, scene_cfg: SceneConfig = SceneC
     """(H, 7) logged ego history ending at `step` (world frame, world.EGO_LOG_COLUMNS), with
     unobserved steps holding the nearest later observed state (cut_sample's rule)."""
     index, inside = _window(world, step, scene_cfg.history_steps)
-    observed = world.ego_valid[index] & inside
-    return world.ego_log[index[_fill_later(observed)]]
+    observed = jnp.take(world.ego_valid, index) & inside
+    return jnp.take(world.ego_log, index[_fill_later(observed)], axis=0)
 
 
 def ego_history_row(x, y, heading, v, accel, yaw_rate):
@@ -100,12 +101,13 @@ def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None
     agents_past, agents_past_valid, agents_valid = _agents(world, objects, pose, scene_cfg)
     time_index = jnp.clip(world.t0_index + step, 0, world.lane_lights.shape[1] - 1)
     lights = jnp.take(world.lane_lights, time_index, axis=1).astype(jnp.float32)  # (L, 4)
-    geometry = _lane_geometry(world, pose)
-    lanes, lanes_valid = _lane_rows(world, pose, geometry, lights, world.lanes_valid[:, 0],
-                                    scene_cfg.num_lanes, scene_cfg.lane_points)
-    route, route_valid = _lane_rows(world, pose, geometry, lights,
-                                    world.lanes_valid[:, 0] & world.lane_on_route,
-                                    scene_cfg.num_route_lanes, scene_cfg.route_points)
+    nearest = _lane_nearest(world, pose)
+    lanes, lanes_valid, rows, chosen = _lane_rows(
+        world, pose, nearest, lights, world.lanes_valid[:, 0], scene_cfg.num_lanes,
+        scene_cfg.lane_points)
+    route, route_valid, _, _ = _lane_rows(
+        world, pose, nearest, lights, world.lanes_valid[:, 0] & world.lane_on_route,
+        scene_cfg.num_route_lanes, scene_cfg.route_points)
     crosswalks, crosswalks_valid = _crosswalks(world, pose, scene_cfg.num_crosswalks)
     paths, paths_valid = _recut_paths(world, pose, scene_cfg.path_samples)
     return Scene(
@@ -115,7 +117,7 @@ def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None
         lanes=lanes, lanes_valid=lanes_valid, crosswalks=crosswalks,
         crosswalks_valid=crosswalks_valid, route_lanes=route[..., :3],
         route_lanes_valid=route_valid, paths=paths, paths_valid=paths_valid,
-        speed_limit=_speed_limit(world, pose, rear_axle_offset_m,
+        speed_limit=_speed_limit(world, rows, chosen, pose, rear_axle_offset_m,
                                  planner_cfg.default_speed_limit))
 
 
@@ -222,35 +224,50 @@ def _observed_rate(heading, observed, dt: float):
 # -------------------------------------------------------------------------------- lanes
 
 
-def _lane_geometry(world: SimScenario, pose) -> dict:
-    """Per world lane: `nearest` (L,) m, and the run [start, stop) (L,) of points within
-    MAP_RADIUS_M around the nearest point."""
-    distance = jnp.where(world.lanes_valid, jnp.sqrt(_squared_distance(world.lanes[..., :2],
-                                                                       pose)), FAR)
-    centre = jnp.argmin(distance, axis=1)
-    nearest = jnp.min(distance, axis=1)
-    outside = distance > MAP_RADIUS_M
-    index = jnp.arange(distance.shape[1])[None, :]
-    start = jnp.max(jnp.where(outside & (index < centre[:, None]), index, -1), axis=1) + 1
-    stop = jnp.min(jnp.where(outside & (index > centre[:, None]), index, distance.shape[1]),
-                   axis=1)
-    return {"nearest": nearest, "start": start, "stop": stop}
+def _lane_nearest(world: SimScenario, pose):
+    """(L,) squared distance (m^2) from the ego to each world lane's nearest valid point.
+
+    The only pass over every lane point per step (the cost that scales with L x Q)."""
+    return jnp.min(jnp.where(world.lanes_valid, _squared_distance(world.lanes[..., :2], pose),
+                             FAR), axis=1)
 
 
-def _lane_rows(world: SimScenario, pose, geometry: dict, lights, eligible, count: int,
+def _lane_rows(world: SimScenario, pose, nearest, lights, eligible, count: int,
                num_points: int):
-    """(count, num_points, 7) LANE_COLUMNS in the ego frame and (count, num_points) mask:
-    the nearest eligible lanes with a run of >= 2 points inside the radius."""
-    usable = eligible & (geometry["nearest"] <= MAP_RADIUS_M) & (
-        geometry["stop"] - geometry["start"] >= 2)
-    rows, chosen = _nearest_k(geometry["nearest"], usable, count)
+    """(count, num_points, 7) LANE_COLUMNS in the ego frame, (count, num_points) mask, and
+    the picked world rows (count,) and their validity: the nearest eligible lanes with a run
+    of >= 2 points inside the radius.
+
+    Runs are found for the count + RUN_SPARE nearest lanes only (a lane whose run is a
+    single point lies at the radius; more than RUN_SPARE of them is not expected)."""
+    near = eligible & (nearest <= MAP_RADIUS_M ** 2)
+    candidates, picked = _nearest_k(nearest, near, count + RUN_SPARE)
+    start, stop = jax.vmap(_run_inside, in_axes=(0, 0, None))(
+        world.lanes[candidates, :, :2], world.lanes_valid[candidates], pose)
+    usable = picked & (stop - start >= 2)
+    # Keep the first `count` usable candidates, in order (a stable top-k over their rank).
+    order, chosen = _nearest_k(jnp.arange(count + RUN_SPARE, dtype=nearest.dtype), usable,
+                               count)
+    rows = candidates[order]
     points = _to_frame(world.lanes[rows, :, :2], pose)  # (count, Q, 2)
     xy, heading = jax.vmap(_resample_run, in_axes=(0, 0, 0, None))(
-        points, geometry["start"][rows], geometry["stop"][rows], num_points)
+        points, start[order], stop[order], num_points)
     light = jnp.broadcast_to(lights[rows][:, None, :], (count, num_points, 4))
     features = jnp.concatenate([xy, heading[..., None], light], axis=-1)
     valid = jnp.broadcast_to(chosen[:, None], (count, num_points))
-    return jnp.where(valid[..., None], features, 0.0), valid
+    return jnp.where(valid[..., None], features, 0.0), valid, rows, chosen
+
+
+def _run_inside(points, valid, pose):
+    """The run [start, stop) of consecutive points (Q, 2) within MAP_RADIUS_M of the ego that
+    holds the lane's nearest point."""
+    distance = jnp.where(valid, _squared_distance(points, pose), FAR)
+    centre = jnp.argmin(distance)
+    outside = distance > MAP_RADIUS_M ** 2
+    index = jnp.arange(distance.shape[0])
+    start = jnp.max(jnp.where(outside & (index < centre), index, -1)) + 1
+    stop = jnp.min(jnp.where(outside & (index > centre), index, distance.shape[0]))
+    return start, stop
 
 
 def _resample_run(points, start, stop, num_points: int):
@@ -304,17 +321,22 @@ def _recut_paths(world: SimScenario, pose, samples: int):
     return jnp.where(valid[..., None], features, 0.0), valid
 
 
-def _speed_limit(world: SimScenario, pose, rear_axle_offset_m: float, default: float):
-    """() m/s: the limit of the lane under the ego's box centre (route lanes first)."""
+def _speed_limit(world: SimScenario, rows, chosen, pose, rear_axle_offset_m: float,
+                 default: float):
+    """() m/s: the limit of the lane under the ego's box centre (route lanes first), looked
+    for among the picked scene lanes `rows` (count,) / `chosen` (count,): a lane within
+    ROUTE_MATCH_DISTANCE_M of the centre lies within ~3.5 m of the rear axle, so it is one
+    of the nearest lanes."""
     centre = jnp.stack([pose[0] + rear_axle_offset_m * jnp.cos(pose[2]),
-                        pose[1] + rear_axle_offset_m * jnp.sin(pose[2]), pose[2]])
-    distance = jnp.sqrt(_squared_distance(world.lanes[..., :2], centre))
-    turn = jnp.abs(_wrap(world.lanes[..., 2] - pose[2]))
-    match = world.lanes_valid & (distance <= sn.ROUTE_MATCH_DISTANCE_M) & (
-        turn <= sn.ROUTE_MATCH_HEADING_RAD)
-    on_route = match & world.lane_on_route[:, None]
-    nearest = jnp.min(jnp.where(match, distance, FAR), axis=1)  # (L,)
+                        pose[1] + rear_axle_offset_m * jnp.sin(pose[2])])
+    lanes = world.lanes[rows]  # (count, Q, 3)
+    distance = jnp.sqrt(_squared_distance(lanes[..., :2], centre))
+    turn = jnp.abs(_wrap(lanes[..., 2] - pose[2]))
+    match = (world.lanes_valid[rows] & chosen[:, None]
+             & (distance <= sn.ROUTE_MATCH_DISTANCE_M) & (turn <= sn.ROUTE_MATCH_HEADING_RAD))
+    on_route = match & world.lane_on_route[rows][:, None]
+    nearest = jnp.min(jnp.where(match, distance, FAR), axis=1)  # (count,)
     nearest_route = jnp.min(jnp.where(on_route, distance, FAR), axis=1)
-    lane = jnp.where(jnp.any(on_route), jnp.argmin(nearest_route), jnp.argmin(nearest))
+    lane = rows[jnp.where(jnp.any(on_route), jnp.argmin(nearest_route), jnp.argmin(nearest))]
     known = jnp.any(match) & world.lane_speed_limit_valid[lane]
     return jnp.where(known, world.lane_speed_limit[lane], jnp.float32(default))

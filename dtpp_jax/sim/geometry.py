@@ -43,8 +43,28 @@ def boxes_overlap(box_a, box_b):
     Touching counts as overlap (like shapely's `intersects`); a zero length or width is
     allowed (a segment). Candidate axes are the two box axes of each rectangle.
     """
-    axes, reach = separating_axes(box_a, box_b)
-    return jnp.all(jnp.abs(axes @ (box_b[:2] - box_a[:2])) <= reach)
+    return oriented_overlap(box_a[:2], heading_vector(box_a[2]), 0.5 * box_a[3:5],
+                            box_b[:2], heading_vector(box_b[2]), 0.5 * box_b[3:5])
+
+
+def oriented_overlap(centre_a, forward_a, half_a, centre_b, forward_b, half_b):
+    """Separating-axis test from precomputed frames; broadcasts over equal-rank leading dims.
+
+    Args: centres (..., 2) m, unit heading vectors (..., 2), half extents (..., 2)
+    [half length, half width] m. Returns (...) bool (touching counts as overlap).
+    No trigonometry, so callers can hoist the heading vectors out of large pair grids.
+    """
+    offset = centre_b - centre_a
+    left_a = jnp.stack([-forward_a[..., 1], forward_a[..., 0]], axis=-1)
+    left_b = jnp.stack([-forward_b[..., 1], forward_b[..., 0]], axis=-1)
+    cos = jnp.abs(jnp.sum(forward_a * forward_b, axis=-1))  # |cos| of the relative heading
+    sin = jnp.abs(jnp.sum(forward_a * left_b, axis=-1))  # |sin|
+    la, wa, lb, wb = half_a[..., 0], half_a[..., 1], half_b[..., 0], half_b[..., 1]
+    along = lambda axis: jnp.abs(jnp.sum(offset * axis, axis=-1))  # noqa: E731
+    return ((along(forward_a) <= la + lb * cos + wb * sin)
+            & (along(left_a) <= wa + lb * sin + wb * cos)
+            & (along(forward_b) <= lb + la * cos + wa * sin)
+            & (along(left_b) <= wb + la * sin + wa * cos))
 
 
 def separating_axes(box_a, box_b):

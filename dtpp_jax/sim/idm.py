@@ -108,11 +108,13 @@ def leader_on_path(points, valid, s, width, obstacles, obstacles_valid, stop_reg
     sample_length = jnp.maximum(jnp.diff(arclength, prepend=arclength[:1]), 1e-3)
     sample_length = sample_length.at[0].set(jnp.maximum(arclength[1] - arclength[0], 1e-3))
     ahead = valid & (arclength > s)
-    # Cross-sections of the swept strip: thin boxes along the path, as wide as the agent.
-    sections = geometry.make_box(points[:, 0], points[:, 1], points[:, 2], sample_length,
-                                 jnp.broadcast_to(width, sample_length.shape))
-    hits = jax.vmap(lambda box: jax.vmap(lambda sec: geometry.boxes_overlap(box[:5], sec))(sections))
-    blocked = hits(obstacles[:, [0, 1, 2, 5, 6]]) & ahead[None, :] & obstacles_valid[:, None]
+    # Cross-sections of the swept strip: thin boxes along the path, as wide as the agent;
+    # one (O, S) grid of separating-axis tests with the heading vectors computed once.
+    section_half = jnp.stack([0.5 * sample_length, jnp.broadcast_to(0.5 * width, sample_length.shape)], -1)
+    hits = geometry.oriented_overlap(
+        points[None, :, :2], geometry.heading_vector(points[None, :, 2]), section_half[None],
+        obstacles[:, None, :2], geometry.heading_vector(obstacles[:, None, 2]), 0.5 * obstacles[:, None, 5:7])
+    blocked = hits & ahead[None, :] & obstacles_valid[:, None]
     edge = arclength - 0.5 * sample_length
     first = jnp.argmax(blocked, axis=-1)  # first blocked sample per obstacle
     distance = jnp.where(jnp.any(blocked, axis=-1), edge[first] - s, cfg.no_leader_gap)

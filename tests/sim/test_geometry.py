@@ -6,6 +6,8 @@ import pytest
 
 from dtpp_jax.sim import geometry, savgol
 
+_OVERLAP = jax.jit(geometry.boxes_overlap)
+
 
 def _corners(box):
     x, y, yaw, length, width = box
@@ -64,7 +66,7 @@ def test_sat_matches_the_exact_oracle_on_random_boxes():
 ])
 def test_sat_known_cases(box_b, expected):
     box_a = jnp.array([0.0, 0.0, 0.0, 4.0, 3.0], jnp.float32)
-    assert bool(jax.jit(geometry.boxes_overlap)(box_a, jnp.asarray(box_b, jnp.float32))) is expected
+    assert bool(_OVERLAP(box_a, jnp.asarray(box_b, jnp.float32))) is expected
 
 
 def test_projection_on_a_padded_polyline():
@@ -86,7 +88,8 @@ def test_point_in_padded_polygon_and_boundary_distance():
     inside = jax.jit(jax.vmap(geometry.point_in_polygon, in_axes=(0, None, None)))
     points = jnp.array([[2.0, 2.0], [5.0, 2.0], [2.0, -0.5], [3.9, 3.9], [30.0, 30.0]])
     np.testing.assert_array_equal(inside(points, square, valid), [True, False, False, True, False])
-    np.testing.assert_allclose(geometry.distance_to_polygon_boundary(jnp.array([6.0, 2.0]), square, valid), 2.0)
+    boundary = geometry.distance_to_polygon_boundary(jnp.array([6.0, 2.0]), square, valid)
+    np.testing.assert_allclose(boundary, 2.0)
     assert not bool(geometry.point_in_polygon(jnp.array([1.0, 0.5]), square[:2], valid[:2]))
 
 

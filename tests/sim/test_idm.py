@@ -41,12 +41,17 @@ def _ego(x=50.0, y=40.0):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _run(agents, paths, ego_box, stop_region=NO_RED, obstacles=NO_OBSTACLES, cfg=CFG):
+def _rollout(agents, paths, ego_box, stop_region, obstacles, cfg):
     def step(state, _):
         new = idm.idm_step(state, paths, ego_box, stop_region=stop_region,
                            obstacles=obstacles[0], obstacles_valid=obstacles[1], dt=DT, cfg=cfg)
         return new, new
     return jax.lax.scan(step, agents, None, length=STEPS)
+
+
+def _run(agents, paths, ego_box, stop_region=NO_RED, obstacles=NO_OBSTACLES, cfg=CFG):
+    """STEPS IDM steps; the same argument structure every time so the rollout compiles once."""
+    return _rollout(agents, paths, ego_box, stop_region, obstacles, cfg=cfg)
 
 
 def test_acceleration_formula_by_hand():

@@ -46,7 +46,8 @@ def test_rear_end_by_another_car_is_not_at_fault_and_driving_into_a_stopped_car_
     into_stopped = rb.make_rollout(rb.straight_ego(v=8.0), [rb.object_track(40.0, 0.0)], [VEHICLE])
     events = _EVENTS(rb.stack([rear_end, into_stopped]))
     assert np.asarray(events.overlap[0, 0]).sum() > 1  # overlapping over several steps ...
-    np.testing.assert_array_equal(np.asarray(events.first_contact).sum(axis=-1)[:, 0], [1, 1])  # ... counted once
+    # ... but counted once.
+    np.testing.assert_array_equal(np.asarray(events.first_contact).sum(axis=-1)[:, 0], [1, 1])
     values, _ = _score_pair(rear_end, into_stopped)
     np.testing.assert_array_equal(values["no_ego_at_fault_collisions"], [1.0, 0.0])
     np.testing.assert_array_equal(values["time_to_collision_within_bound"], [1.0, 0.0])

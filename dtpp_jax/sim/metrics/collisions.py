@@ -15,7 +15,7 @@ from flax import struct
 
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.metrics import ego_geometry
-from dtpp_jax.sim.metrics.types import STATIC, MetricResult, Rollout
+from dtpp_jax.sim.metrics.containers import STATIC, MetricResult, Rollout
 from dtpp_jax.sim.sim_config import SimConfig
 
 

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from dtpp_jax.sim import geometry
-from dtpp_jax.sim.metrics.types import MetricMap
+from dtpp_jax.sim.metrics.containers import MetricMap
 
 # Lanes whose end and start are this close are connected (one continues the other), m.
 CONNECTION_DISTANCE = 0.5

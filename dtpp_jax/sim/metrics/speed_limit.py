@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from dtpp_jax.sim.metrics.types import MetricResult, Rollout
+from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
 from dtpp_jax.sim.sim_config import SimConfig
 
 

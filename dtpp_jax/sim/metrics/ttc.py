@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.metrics import collisions, ego_geometry, map_queries
-from dtpp_jax.sim.metrics.types import MetricResult, Rollout
+from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
 from dtpp_jax.sim.sim_config import SimConfig
 
 

@@ -79,11 +79,11 @@ class Rollout:
 
     def validate(self, *, source: str = "rollout") -> "Rollout":
         """Check shapes, dtypes and finiteness (host side); return self. Raises ValueError."""
-        steps = np.shape(self.ego)[0] if np.ndim(self.ego) == 2 else -1
-        count = np.shape(self.objects)[0] if np.ndim(self.objects) == 3 else -1
-        lanes = np.shape(self.map.lane_centerlines)[:2] if np.ndim(self.map.lane_centerlines) == 3 else (-1, -1)
-        polygons = np.shape(self.map.drivable_polygons)[:2] if np.ndim(self.map.drivable_polygons) == 3 else (-1, -1)
-        route = np.shape(self.route)[0] if np.ndim(self.route) == 2 else -1
+        steps = _leading(self.ego, 2, 1)[0]
+        count = _leading(self.objects, 3, 1)[0]
+        lanes = _leading(self.map.lane_centerlines, 3, 2)
+        polygons = _leading(self.map.drivable_polygons, 3, 2)
+        route = _leading(self.route, 2, 1)[0]
         spec = {
             "ego": (self.ego, (steps, 6), float), "objects": (self.objects, (count, steps, 7), float),
             "object_types": (self.object_types, (count,), int),
@@ -101,6 +101,12 @@ class Rollout:
         for name, (value, shape, kind) in spec.items():
             _check_field(source, name, np.asarray(value), shape, kind)
         return self
+
+
+def _leading(value, ndim, count):
+    """The first `count` sizes of an array expected to have `ndim` axes (-1 when it has not)."""
+    shape = np.shape(value)
+    return tuple(shape[:count]) if len(shape) == ndim else (-1,) * count
 
 
 def _check_field(source, name, value, shape, kind):

@@ -1,0 +1,168 @@
+"""Evaluate planners open loop (and closed loop) with nuPlan's metrics.
+
+    python -m train.evaluate --mode open_loop --planner dtpp --checkpoint runs/cpu \
+        --data data/sumo --out runs/eval [--split val] [--batch 16]
+
+Writes per-scene and aggregate JSON, a markdown table and plots to --out. A scene that
+fails is reported, not fatal.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+import configs
+from dtpp_jax import model
+from dtpp_jax.config import Config, from_dict
+from dtpp_jax.data import shards
+from dtpp_jax.eval import open_loop_eval
+from dtpp_jax.eval.planners import PLANNERS, make_planner
+from dtpp_jax.training.optim import make_optimizer
+from train import checkpoint
+from train.train import init_state
+
+NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
+
+
+def load_params(checkpoint_dir: str, cfg: Config | None = None):
+    """(params, cfg) from a training workdir or its checkpoints/ folder (latest step)."""
+    folder = Path(checkpoint_dir)
+    if (folder / "checkpoints").is_dir():
+        folder = folder / "checkpoints"
+    record = checkpoint.read_record(folder)
+    cfg = cfg or from_dict(record["config"])
+    optimizer = make_optimizer(cfg.optim, 1)
+    abstract = jax.eval_shape(lambda: init_state(cfg, optimizer, jax.random.PRNGKey(0)))
+    state, _ = checkpoint.restore(checkpoint.manager(folder), abstract)
+    return state["params"], cfg
+
+
+def open_loop_metrics(planner: str, cfg: Config, params, dataset, *, batch_size: int,
+                      max_batches: int = 0) -> dict:
+    """Aggregate and per-scene open-loop metrics of one planner on a ShardDataset."""
+    fn = jax.jit(functools.partial(open_loop_eval.sample_metrics, make_planner(planner, cfg=cfg)))
+    num = len(dataset)
+    batch_size = min(batch_size, num)
+    order = np.arange(num)
+    per_sample: dict[str, list] = {}
+    started = time.perf_counter()
+    stops = range(0, num - num % batch_size, batch_size)
+    for b, start in enumerate(tqdm(stops, desc=f"open loop {planner}", unit="batch")):
+        if max_batches and b >= max_batches:
+            break
+        batch = shards.take(dataset, order[start:start + batch_size])
+        out = jax.device_get(fn(params, batch, jax.random.PRNGKey(b)))
+        for k, v in out.items():
+            per_sample.setdefault(k, []).append(np.asarray(v))
+    seconds = time.perf_counter() - started
+    arrays = {k: np.concatenate(v) for k, v in per_sample.items()}
+    used = len(arrays["plan"])
+    truth = shards.take(dataset, order[:used]).truth
+    scene_ids = dataset.scene_ids[:used]
+    scores = open_loop_eval.scene_scores(arrays["plan"], np.asarray(truth.ego_future),
+                                         np.asarray(truth.ego_future_valid), scene_ids)
+    summary = {"planner": planner, "samples": used, "scenes": len(scores),
+               "open_loop_score": float(np.mean(list(scores.values()))) if scores else 0.0,
+               "samples_per_second": used / max(seconds, 1e-9)}
+    for name in [k for k in arrays if k.startswith("plan_") and not k.endswith("_count")
+                 and k != "plan_valid"]:
+        counts = arrays[f"{name}_count"]
+        summary[name] = float((arrays[name] * counts).sum() / max(counts.sum(), 1))
+    summary["plan_valid_fraction"] = float(arrays["plan_valid"].mean())
+    return {"summary": summary, "per_scene": scores}
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
+    head = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
+    body = "".join("| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |\n" for r in rows)
+    return head + body
+
+
+def _fmt(value) -> str:
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+def tree_figures(cfg: Config, params, dataset, out_png: Path, count: int = 4) -> None:
+    """Plot DTPP's planned trees with predicted scenario trees for a few samples."""
+    from dtpp_jax.eval.plots import save_tree_figure
+    from dtpp_jax.planner.plan import plan
+    from dtpp_jax.scene import index
+
+    planner = jax.jit(functools.partial(plan, cfg=cfg))
+    picks = np.linspace(0, len(dataset) - 1, count).astype(int)
+    items = []
+    for i in picks:
+        sample = index(dataset.samples, int(i))
+        out = jax.device_get(planner(params, sample.scene))
+        items.append((sample.scene, out, sample.truth, f"{dataset.scene_ids[i]} #{i}"))
+    save_tree_figure(out_png, items)
+
+
+def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out_dir: Path, *,
+                     planners=("dtpp", "constant_velocity"), split: str = "val",
+                     batch_size: int = 16) -> dict:
+    """Open-loop evaluation of several planners; writes JSON, report.md and trees.png."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset = shards.load_split(data_dir, split, scene_cfg=cfg.scene)
+    params = None
+    if checkpoint_dir and any(p in NEEDS_PARAMS for p in planners):
+        params, cfg = load_params(checkpoint_dir, cfg)
+    results = {}
+    for name in planners:
+        if name in NEEDS_PARAMS and params is None:
+            params = model.init_params(jax.random.PRNGKey(cfg.seed), cfg)
+        results[name] = open_loop_metrics(name, cfg, params, dataset, batch_size=batch_size)
+    (out_dir / "open_loop.json").write_text(json.dumps(results, indent=2, default=float))
+    columns = ["planner", "scenes", "samples", "open_loop_score", "plan_ade_3s", "plan_fde_3s",
+               "plan_ade_8s", "plan_fde_8s", "plan_ahe_8s"]
+    table = markdown_table([r["summary"] for r in results.values()], columns)
+    lines = [f"# dtpp-jax evaluation ({split} split of {data_dir})", "",
+             "Open loop (ego follows the log; errors in m / rad; score: nuPlan OLS in [0, 1]).",
+             "", table]
+    if params is not None:
+        tree_figures(cfg, params, dataset, out_dir / "trees.png")
+        lines += ["", "![planned trees](trees.png)"]
+    curves = Path(checkpoint_dir or "") / "curves.png"
+    if checkpoint_dir and curves.exists():
+        lines += ["", f"![training curves]({curves.resolve()})"]
+    (out_dir / "report.md").write_text("\n".join(lines) + "\n")
+    print(table)
+    return results
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--mode", default="open_loop",
+                        choices=("open_loop", "closed_loop_nonreactive", "closed_loop_reactive"))
+    parser.add_argument("--planner", default="dtpp", help=f"comma-separated, of {PLANNERS}")
+    parser.add_argument("--checkpoint", help="training workdir (for DTPP planners)")
+    parser.add_argument("--config", default="cpu", help="used when no checkpoint is given")
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--batch", type=int, default=16)
+    args = parser.parse_args(argv)
+    cfg = configs.load(args.config)
+    planners = tuple(args.planner.split(","))
+    if args.mode == "open_loop":
+        open_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
+                         split=args.split, batch_size=args.batch)
+    else:
+        from train.closed_loop import closed_loop_report
+
+        closed_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
+                           reactive=args.mode.endswith("_reactive") and "non" not in args.mode,
+                           batch_size=args.batch)
+
+
+if __name__ == "__main__":
+    main()
