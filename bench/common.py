@@ -14,6 +14,26 @@ import jax
 import jax.numpy as jnp
 
 
+# XLA:CPU (jax 0.10) hands dots to YNNPACK; by default it also pulls neighbouring elementwise
+# ops and reductions (LayerNorm, max-pools, GELU tails) into those fusions, which the
+# profile shows running 2-6x slower than the dot alone, worst under vmap. Optimization
+# barriers are stripped before fusion, so they cannot stop it. Giving YNNPACK only the dots
+# fixes it per compilation: jax.jit(f, compiler_options=COMPILER_OPTIONS["individual_dot"]).
+COMPILER_OPTIONS = {
+    "default": {},
+    "individual_dot": {"xla_cpu_experimental_ynn_fusion_type":
+                       "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+}
+
+
+def compiler_options(name: str) -> dict:
+    """The jax.jit compiler_options preset `name` (see COMPILER_OPTIONS); {} off CPU."""
+    if name not in COMPILER_OPTIONS:
+        raise ValueError(f"unknown compiler options {name!r}; expected one of "
+                         f"{sorted(COMPILER_OPTIONS)}")
+    return COMPILER_OPTIONS[name] if jax.default_backend() == "cpu" else {}
+
+
 def block(tree: Any) -> Any:
     return jax.block_until_ready(tree)
 

@@ -49,10 +49,14 @@ def restore(mngr: ocp.CheckpointManager, abstract_state: Any,
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{mngr.directory}: no checkpoint to restore")
-    _check_shapes(mngr, step, abstract_state)
     target = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
-    restored = mngr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(target), record=ocp.args.JsonRestore()))
+    try:
+        restored = mngr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(target), record=ocp.args.JsonRestore()))
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointMismatchError(
+            f"{mngr.directory} step {step}: checkpoint does not match the model being "
+            f"restored (was it written with another config?): {err}") from err
     return restored["state"], dict(restored["record"])
 
 
@@ -63,34 +67,6 @@ def read_record(directory: str | os.PathLike, step: int | None = None) -> dict:
     if step is None:
         raise FileNotFoundError(f"{directory}: no checkpoint found")
     return dict(mngr.restore(step, args=ocp.args.Composite(record=ocp.args.JsonRestore()))["record"])
-
-
-def _check_shapes(mngr: ocp.CheckpointManager, step: int, abstract_state: Any) -> None:
-    try:
-        meta = mngr.item_metadata(step)
-        stored = meta["state"] if "state" in meta else None
-    except Exception:  # metadata unavailable: orbax's own restore check still applies
-        return
-    if stored is None:
-        return
-    want = {jax.tree_util.keystr(p): tuple(v.shape)
-            for p, v in jax.tree_util.tree_flatten_with_path(abstract_state)[0]}
-    have = {}
-    for p, v in jax.tree_util.tree_flatten_with_path(stored)[0]:
-        shape = getattr(v, "shape", None)
-        if shape is not None:
-            have[jax.tree_util.keystr(p)] = tuple(shape)
-    missing = sorted(set(want) - set(have))
-    extra = sorted(set(have) - set(want))
-    wrong = sorted(k for k in set(want) & set(have) if want[k] != have[k])
-    if missing or extra or wrong:
-        details = [f"missing {missing[:3]}" if missing else "",
-                   f"unexpected {extra[:3]}" if extra else "",
-                   "shape " + "; ".join(f"{k}: checkpoint {have[k]} vs model {want[k]}"
-                                        for k in wrong[:3]) if wrong else ""]
-        raise CheckpointMismatchError(
-            f"{mngr.directory} step {step}: checkpoint does not match the model "
-            f"({', '.join(d for d in details if d)}); was it written with another config?")
 
 
 def to_numpy(tree: Any) -> Any:

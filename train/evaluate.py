@@ -26,7 +26,7 @@ from dtpp_jax.eval import open_loop_eval
 from dtpp_jax.eval.planners import PLANNERS, make_planner
 from dtpp_jax.training.optim import make_optimizer
 from train import checkpoint
-from train.train import init_state
+from train.train import abstract_state
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 
@@ -39,8 +39,7 @@ def load_params(checkpoint_dir: str, cfg: Config | None = None):
     record = checkpoint.read_record(folder)
     cfg = cfg or from_dict(record["config"])
     optimizer = make_optimizer(cfg.optim, 1)
-    abstract = jax.eval_shape(lambda: init_state(cfg, optimizer, jax.random.PRNGKey(0)))
-    state, _ = checkpoint.restore(checkpoint.manager(folder), abstract)
+    state, _ = checkpoint.restore(checkpoint.manager(folder), abstract_state(cfg, optimizer))
     return state["params"], cfg
 
 

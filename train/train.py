@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,16 @@ def init_state(cfg: Config, optimizer, key) -> dict:
             "step": jnp.zeros((), jnp.int32), "key": run_key}
 
 
+def abstract_state(cfg: Config, optimizer) -> dict:
+    """The training state's structure (jax.ShapeDtypeStruct leaves) without initialising."""
+    from dtpp_jax.model.api import param_shapes
+
+    params = param_shapes(cfg)
+    return {"params": params, "opt_state": jax.eval_shape(optimizer.init, params),
+            "step": jax.ShapeDtypeStruct((), jnp.int32),
+            "key": jax.eval_shape(lambda: jax.random.PRNGKey(0))}
+
+
 def data_mesh() -> Mesh:
     """A 1-D mesh over every device (all hosts), axis 'data'."""
     return Mesh(np.asarray(jax.devices()), ("data",))
@@ -70,6 +81,14 @@ def compile_step(cfg: Config, optimizer, mesh: Mesh):
     evaluate = jax.jit(make_eval_step(cfg), in_shardings=(replicated, batched, replicated),
                        out_shardings=replicated)
     return step, evaluate, batched
+
+
+def enable_compilation_cache() -> None:
+    """Persist compiled programs across runs (DTPP_JAX_CACHE, default ~/.cache/dtpp_jax/xla):
+    a resumed or repeated run starts in seconds instead of recompiling."""
+    folder = os.environ.get("DTPP_JAX_CACHE", str(Path.home() / ".cache" / "dtpp_jax" / "xla"))
+    if folder:
+        jax.config.update("jax_compilation_cache_dir", folder)
 
 
 def maybe_init_distributed() -> None:
@@ -110,7 +129,14 @@ class MetricsLog:
 
 def evaluate_split(evaluate, params, dataset, batch_size: int, max_batches: int, key,
                    sharding) -> dict[str, float]:
-    """Mean of eval metrics over the first `max_batches` batches (fixed order)."""
+    """Mean of eval metrics over the first `max_batches` batches (fixed order).
+
+    The batch shrinks to the split's size (a multiple of the device count) when the
+    validation split is smaller than one training batch."""
+    devices = sharding.mesh.size
+    batch_size = min(batch_size, len(dataset) // devices * devices)
+    if batch_size == 0:
+        return {}
     totals: dict[str, float] = {}
     count = 0
     for b, batch in enumerate(shards.batches(dataset, batch_size, seed=0, epoch=0)):
@@ -145,8 +171,7 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     record = {"config": to_dict(cfg), "data_index": train_set.index, "data_dir": str(data_dir)}
     start = 0
     if resume and checkpoint.latest_step(mngr) is not None:
-        abstract = jax.eval_shape(lambda: state)
-        state, _ = checkpoint.restore(mngr, abstract)
+        state, _ = checkpoint.restore(mngr, abstract_state(cfg, optimizer))
         start = int(state["step"])
         log.truncate_after(start)
         print(f"resumed from step {start} in {mngr.directory}")
@@ -173,7 +198,8 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
             if val_set is not None and (step % options.eval_every == 0 or step == total_steps):
                 val = evaluate_split(eval_fn, params, val_set, batch_size, options.val_batches,
                                      jax.random.PRNGKey(0), batch_sharding)
-                log.write(step, "val", val)
+                if val:
+                    log.write(step, "val", val)
                 last = {**last, **{f"val/{k}": v for k, v in val.items()}}
             out_of_time = (options.time_limit_s > 0
                            and time.perf_counter() - started > options.time_limit_s)
@@ -181,6 +207,8 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
                 state = {"params": params, "opt_state": opt_state,
                          "step": jnp.asarray(step, jnp.int32), "key": state["key"]}
                 checkpoint.save(mngr, step, state, {**record, "step": step})
+            if os.environ.get("DTPP_FAULT_KILL_AT_STEP") == str(step):
+                os.kill(os.getpid(), signal.SIGKILL)  # fault injection for the resume test
             if step >= total_steps or out_of_time:
                 break
         if out_of_time:
@@ -258,6 +286,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    enable_compilation_cache()
     cfg = config_from_args(args)
     options = RunOptions(steps=args.steps, eval_every=args.eval_every,
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every,

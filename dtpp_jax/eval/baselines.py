@@ -34,6 +34,9 @@ from dtpp_jax.sim.bicycle import rear_axle_to_center_box
 from dtpp_jax.sim.idm import idm_acceleration
 from dtpp_jax.sim.sim_config import IDMConfig, MetricsConfig, VehicleConfig
 
+# Coarse step (samples) of the nearest-sample searches along a reference path.
+PROJECTION_STRIDE = 10
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class BaselineConfig:
@@ -52,6 +55,10 @@ class BaselineConfig:
     min_blend_length: float = 10.0  # m
     score_steps: int = 40  # 4 s at 0.1 s
     ttc_steps: int = 9  # projections at 0.1 .. 0.9 s (below the 0.95 s bound)
+    # Drivable area: the lanes nearest to this much of the path are checked (4 s at 15 m/s
+    # is 60 m; more lanes than this close to the path is unusual outside big junctions).
+    drivable_lanes: int = 12
+    drivable_lookahead: float = 80.0  # m
     # Weights of progress, time to collision and comfort (nuPlan: 5, 5, 2).
     score_weights: tuple[float, float, float] = (5.0, 5.0, 2.0)
 
@@ -72,6 +79,17 @@ class AgentForecast:
     station: Any
     lateral: Any
     along_speed: Any
+
+
+@struct.dataclass
+class LaneSegments:
+    """Lane centreline segments, G of them: start (G, 2) m, delta (G, 2) m (end - start),
+    length_sq (G,) m^2 (floored at 1e-12), valid (G,) bool (both end points valid)."""
+
+    start: Any
+    delta: Any
+    length_sq: Any
+    valid: Any
 
 
 @struct.dataclass
@@ -139,15 +157,40 @@ def project_on_path(points, path, path_valid, *, spacing: float):
 
     points: (N, 2) m; path (S, 4); path_valid (S,). Returns station (N,) m, lateral (N,) m
     (+ left) and tangent (N, 2) unit vectors of the nearest samples.
+    The nearest sample is searched coarse to fine (every PROJECTION_STRIDE-th sample, then
+    the samples around the coarse winner): exact for paths that do not double back within
+    PROJECTION_STRIDE samples.
     """
-    delta = points[:, None, :] - path[None, :, :2]
-    distance_sq = jnp.where(path_valid[None, :], jnp.sum(delta * delta, axis=-1), geometry.FAR)
-    nearest = jnp.argmin(distance_sq, axis=-1)
+    num_samples = path.shape[0]
+    coarse = jnp.arange(0, num_samples, PROJECTION_STRIDE)
+    near_coarse = coarse[_nearest_sample(points, path[coarse, :2], path_valid[coarse])]
+    window = jnp.arange(-PROJECTION_STRIDE, PROJECTION_STRIDE + 1)
+    candidates = jnp.clip(near_coarse[:, None] + window[None, :], 0, num_samples - 1)  # (N, W)
+    distance_sq = jnp.where(path_valid[candidates],
+                            _squared_distances(points, path[candidates, 0], path[candidates, 1]),
+                            geometry.FAR)
+    nearest = jnp.take_along_axis(candidates, jnp.argmin(distance_sq, axis=-1)[:, None], axis=1)[:, 0]
     tangent = geometry.heading_vector(path[nearest, 2])
     offset = points - path[nearest, :2]
     station = nearest * spacing + jnp.sum(offset * tangent, axis=-1)
     lateral = tangent[:, 0] * offset[:, 1] - tangent[:, 1] * offset[:, 0]
     return station, lateral, tangent
+
+
+def _nearest_sample(points, samples, samples_valid):
+    """Index (N,) of the nearest valid sample (K, 2) to each point (N, 2)."""
+    shape = (points.shape[0], samples.shape[0])
+    distance_sq = _squared_distances(points, jnp.broadcast_to(samples[None, :, 0], shape),
+                                     jnp.broadcast_to(samples[None, :, 1], shape))
+    return jnp.argmin(jnp.where(samples_valid[None, :], distance_sq, geometry.FAR), axis=-1)
+
+
+def _squared_distances(points, x, y):
+    """Squared distances (N, K) of points (N, 2) to targets with coordinates x, y (N, K).
+
+    x and y stay apart: (N, K) planes vectorise far better than a trailing axis of 2."""
+    dx, dy = points[:, 0, None] - x, points[:, 1, None] - y
+    return dx * dx + dy * dy
 
 
 def lateral_profile(station, start_station, start_lateral, target, blend_length):
@@ -306,25 +349,45 @@ def at_fault_collision(ego_boxes, speed, forecast: AgentForecast, *,
     return jnp.any(overlap & forecast.valid[None, :] & moving[:, None] & ~from_behind)
 
 
-def drivable(ego_boxes, scene: Scene, *, baseline: BaselineConfig = BaselineConfig()):
+def nearby_lane_segments(scene: Scene, *, cfg: Config,
+                         baseline: BaselineConfig = BaselineConfig()) -> LaneSegments:
+    """The baseline.drivable_lanes lanes of scene.lanes nearest to the first
+    baseline.drivable_lookahead m of scene.paths[0] (where every scored ego pose lies), as
+    segments (see LaneSegments); shared by all proposals of a scene."""
+    path, path_valid = scene.paths[0], scene.paths_valid[0]
+    stride = PROJECTION_STRIDE
+    ahead = jnp.arange(0, path.shape[0], stride)
+    ahead_valid = path_valid[ahead] & (ahead * cfg.planner.path_spacing
+                                       <= baseline.drivable_lookahead)
+    lane_points = scene.lanes[..., :2].reshape(-1, 2)
+    nearest = _nearest_sample(lane_points, path[ahead, :2], ahead_valid)
+    gap = jnp.linalg.norm(lane_points - path[ahead[nearest], :2], axis=-1)
+    gap = jnp.where(scene.lanes_valid.reshape(-1), gap, geometry.FAR)
+    lane_gap = jnp.min(gap.reshape(scene.lanes.shape[:2]), axis=-1)
+    num_lanes = min(baseline.drivable_lanes, scene.lanes.shape[0])
+    chosen = jax.lax.top_k(-lane_gap, num_lanes)[1]
+    lanes, valid = scene.lanes[chosen, :, :2], scene.lanes_valid[chosen]
+    delta = lanes[:, 1:] - lanes[:, :-1]
+    return LaneSegments(start=lanes[:, :-1].reshape(-1, 2), delta=delta.reshape(-1, 2),
+                        length_sq=jnp.maximum(jnp.sum(delta * delta, axis=-1), 1e-12).reshape(-1),
+                        valid=(valid[:, :-1] & valid[:, 1:]).reshape(-1))
+
+
+def drivable(ego_boxes, segments: LaneSegments, *, baseline: BaselineConfig = BaselineConfig()):
     """Every corner of every ego box (T, 5) within lane_half_width + drivable_margin of a
-    valid lane centreline segment of scene.lanes -> () bool (True when the map has no lane)."""
+    valid lane centreline segment -> () bool (True when there is no valid segment)."""
     corners = jax.vmap(geometry.box_corners)(ego_boxes).reshape(-1, 2)
-    start, end = scene.lanes[:, :-1, :2], scene.lanes[:, 1:, :2]
-    segment_ok = scene.lanes_valid[:, :-1] & scene.lanes_valid[:, 1:]
-
-    delta = end - start
-    length_sq = jnp.maximum(jnp.sum(delta * delta, axis=-1), 1e-12)
-
-    def distance_to_lanes(point):
-        rel = point[None, None, :] - start
-        t = jnp.clip(jnp.sum(rel * delta, axis=-1) / length_sq, 0.0, 1.0)
-        distance = jnp.linalg.norm(rel - t[..., None] * delta, axis=-1)
-        return jnp.min(jnp.where(segment_ok, distance, geometry.FAR))
-
+    # x and y kept apart: (4T, G) planes vectorise far better than a trailing axis of 2.
+    rel_x = corners[:, 0, None] - segments.start[None, :, 0]
+    rel_y = corners[:, 1, None] - segments.start[None, :, 1]
+    along = rel_x * segments.delta[None, :, 0] + rel_y * segments.delta[None, :, 1]
+    t = jnp.clip(along / segments.length_sq[None, :], 0.0, 1.0)
+    # |rel - t d|^2 without materialising the foot points.
+    distance_sq = (rel_x * rel_x + rel_y * rel_y - 2.0 * t * along
+                   + t * t * segments.length_sq[None, :])
+    nearest_sq = jnp.min(jnp.where(segments.valid[None, :], distance_sq, geometry.FAR), axis=-1)
     reach = baseline.lane_half_width + baseline.metrics.drivable_margin
-    inside = jax.vmap(distance_to_lanes)(corners) <= reach
-    return jnp.all(inside) | ~jnp.any(segment_ok)
+    return jnp.all(nearest_sq <= reach * reach) | ~jnp.any(segments.valid)
 
 
 def ttc_within_bound(ego_boxes, speed, forecast: AgentForecast, *, cfg: Config,
@@ -341,11 +404,13 @@ def ttc_within_bound(ego_boxes, speed, forecast: AgentForecast, *, cfg: Config,
     ego_velocity = speed[:, None] * geometry.heading_vector(ego_boxes[:, 2])
 
     def meets(ego, velocity, agent, agent_velocity):
+        # Translating boxes keep their separating axes: project gap and velocity once.
         axes, reach = geometry.separating_axes(ego, agent)
-        gap = agent[:2] - ego[:2]
-        relative = agent_velocity - velocity
-        moved = gap[None, :] + horizons[:, None] * relative[None, :]
-        return jnp.any(jnp.all(jnp.abs(moved @ axes.T) <= reach[None, :], axis=-1))
+        gap = axes[:, 0] * (agent[0] - ego[0]) + axes[:, 1] * (agent[1] - ego[1])
+        closing = (axes[:, 0] * (agent_velocity[0] - velocity[0])
+                   + axes[:, 1] * (agent_velocity[1] - velocity[1]))
+        moved = gap[None, :] + horizons[:, None] * closing[None, :]
+        return jnp.any(jnp.all(jnp.abs(moved) <= reach[None, :], axis=-1))
 
     per_agent = jax.vmap(meets, in_axes=(None, None, 0, 0))
     hits = jax.vmap(per_agent, in_axes=(0, 0, 0, None))(ego_boxes, ego_velocity, agents,
@@ -392,7 +457,8 @@ def score_rollouts(scene: Scene, rollouts: Rollout, forecast: AgentForecast, *, 
     start_station, _ = start_on_path(scene, cfg=cfg)
     collision = jax.vmap(lambda b, v: at_fault_collision(b, v, forecast, baseline=baseline))(
         boxes, speed)
-    on_road = jax.vmap(lambda b: drivable(b, scene, baseline=baseline))(boxes)
+    segments = nearby_lane_segments(scene, cfg=cfg, baseline=baseline)
+    on_road = jax.vmap(lambda b: drivable(b, segments, baseline=baseline))(boxes)
     progress = rollouts.station[:, steps - 1] - start_station
     progress_score = progress_scores(progress, ~collision & on_road, baseline=baseline)
     ttc_ok = jax.vmap(lambda b, v: ttc_within_bound(b, v, forecast, cfg=cfg,

@@ -32,7 +32,7 @@ def closest_branch(branches: jax.Array, branch_valid: jax.Array, ego_future: jax
     ego_future: (>=T, >=2) truth; ego_future_valid: (>=T,) bool.
     """
     last = branches.shape[1] - 1
-    distance = jnp.linalg.norm(branches[:, last, :2] - ego_future[last, :2], axis=-1)
+    distance = jnp.linalg.norm(branches[:, last, :2] - ego_future[None, last, :2], axis=-1)
     distance = jnp.where(branch_valid, distance, jnp.inf)
     index = jnp.argmin(distance).astype(jnp.int32)
     best = distance[index]

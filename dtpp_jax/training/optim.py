@@ -1,6 +1,7 @@
 """The optimizer: gradient-norm clipping + AdamW with a step-halving schedule."""
 from __future__ import annotations
 
+import jax
 import optax
 
 from dtpp_jax.config import OptimConfig
@@ -18,24 +19,30 @@ def learning_rate_schedule(cfg: OptimConfig, steps_per_epoch: int) -> optax.Sche
     return optax.piecewise_constant_schedule(cfg.learning_rate, boundaries)
 
 
-def make_optimizer(cfg: OptimConfig, steps_per_epoch: int,
-                   mask=None) -> optax.GradientTransformation:
-    """clip_by_global_norm(grad_clip_norm) then AdamW(schedule, weight_decay).
+def trainable_mask(params):
+    """True for the trainable collection params["params"], False for constants (the
+    positional encodings under params["constants"] must never be decayed or updated)."""
+    return {name: jax.tree_util.tree_map(lambda _: name == "params", tree)
+            for name, tree in params.items()}
 
-    mask: optional pytree of bools (True = trainable); frozen leaves get zero updates
-    (used to fit cost weights with the predictor frozen).
+
+def make_optimizer(cfg: OptimConfig, steps_per_epoch: int,
+                   mask=trainable_mask) -> optax.GradientTransformation:
+    """clip_by_global_norm(grad_clip_norm) then AdamW(schedule, weight_decay), applied to the
+    leaves `mask` marks True; every other leaf gets a zero update.
+
+    mask: a pytree of bools or a function params -> pytree of bools; the default trains
+    params["params"]. Pass a narrower mask to fit a part alone (e.g. the cost weights with
+    the predictor frozen).
     """
     tx = optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip_norm),
         optax.adamw(learning_rate_schedule(cfg, steps_per_epoch), weight_decay=cfg.weight_decay),
     )
-    if mask is not None:
-        tx = optax.chain(optax.masked(tx, mask),
-                         optax.masked(optax.set_to_zero(), _invert(mask)))
-    return tx
+    return optax.chain(optax.masked(tx, mask), optax.masked(optax.set_to_zero(), _invert(mask)))
 
 
 def _invert(mask):
-    import jax
-
+    if callable(mask):
+        return lambda params: jax.tree_util.tree_map(lambda m: not m, mask(params))
     return jax.tree_util.tree_map(lambda m: not m, mask)

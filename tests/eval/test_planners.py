@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import configs
+from conftest import NUPLAN_DIR
 from dtpp_jax import model
 from dtpp_jax import scene as scene_lib
 from dtpp_jax.data.synthetic import synthetic_batch, synthetic_sample
@@ -53,10 +54,16 @@ def _road_scene(agents=(), speed=10.0, num_lanes=3, ego_velocity=None):
                          ).validate(CFG.scene, source="test scene")
 
 
-def _speeds(plan, v0):
+def _speeds(plan):
     """Speeds (80,) m/s from consecutive plan positions (the first from the origin)."""
     xy = np.concatenate([np.zeros((1, 2)), np.asarray(plan)[:, :2]])
     return np.linalg.norm(np.diff(xy, axis=0), axis=-1) / CFG.scene.dt
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(name):
+    """jit(vmap(planner)) over (inputs, keys), compiled once per name for the whole module."""
+    return jax.jit(jax.vmap(planners.make_planner(name, cfg=CFG), in_axes=(None, 0, 0)))
 
 
 def _inputs(seed):
@@ -80,7 +87,7 @@ _SLOW_TREES = ("dtpp_no_prune", "tpp")
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_TREES
                                   else n for n in planners.PLANNERS])
 def test_every_planner_is_batched_finite_and_compiles_once(name, params):
-    planner = jax.jit(jax.vmap(planners.make_planner(name, cfg=CFG), in_axes=(None, 0, 0)))
+    planner = _batched(name)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     first = planner(params, _inputs(0), keys)
     second = planner(params, _inputs(1), keys)
@@ -89,9 +96,26 @@ def test_every_planner_is_batched_finite_and_compiles_once(name, params):
         assert result.valid.shape == (2,) and result.valid.dtype == jnp.bool_
         assert np.all(np.isfinite(result.plan))
         assert np.all(result.valid)  # synthetic scenes have a usable path and tree
-    assert planner._cache_size() == 1
+    assert planner._cache_size() == 1  # (other tests may have called it: same shapes)
     # Different scenes give different plans (the planner reads its input).
     assert not np.allclose(first.plan, second.plan)
+
+
+def test_planners_on_real_nuplan_scenes(params, nuplan_files):
+    from dtpp_jax.data.nuplan import load_nuplan_npz
+
+    samples = [load_nuplan_npz(path).sample for path in nuplan_files[:2]]
+    if len(samples) < 2:
+        pytest.skip(f"need 2 nuPlan feature files in {NUPLAN_DIR}, found {len(samples)}")
+    batch = scene_lib.stack(samples)
+    inputs = planners.PlannerInput(scene=batch.scene, expert=batch.truth.ego_future,
+                                   expert_valid=batch.truth.ego_future_valid)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    for name in ("dtpp", "idm", "pdm_closed"):  # compiled already for synthetic batches
+        result = _batched(name)(params, inputs, keys)
+        assert np.all(np.isfinite(result.plan)) and np.all(result.valid), name
+        # Plans start at the ego and move forward (these logs drive forward).
+        assert np.all(np.abs(result.plan[:, 0, :2]) < 2.0) and np.all(result.plan[:, -1, 0] > 0)
 
 
 def test_unknown_planner_name_lists_the_known_ones():
@@ -126,15 +150,14 @@ def test_log_replay_returns_the_expert_and_its_validity():
     assert not bool(replay(None, inputs.replace(expert_valid=expert_valid), None).valid)
 
 
-def test_baselines_fall_back_to_constant_velocity_without_a_path():
-    scene = _road_scene(speed=7.0)
-    scene = scene.replace(paths_valid=np.zeros_like(np.asarray(scene.paths_valid)))
-    inputs = planners.PlannerInput(scene=scene, expert=np.zeros((80, 3), np.float32),
-                                   expert_valid=np.ones(80, bool))
-    expected = planners.constant_velocity_plan(scene, cfg=CFG)
+def test_baselines_fall_back_to_constant_velocity_without_a_path(params):
+    inputs = _inputs(0)
+    scenes = inputs.scene.replace(paths_valid=np.zeros_like(np.asarray(inputs.scene.paths_valid)))
+    expected = jax.vmap(lambda s: planners.constant_velocity_plan(s, cfg=CFG))(scenes)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
     for name in ("idm", "pdm_closed"):
-        result = jax.jit(planners.make_planner(name, cfg=CFG))(None, inputs, None)
-        assert not bool(result.valid), name
+        result = _batched(name)(params, inputs.replace(scene=scenes), keys)  # (cached trace)
+        assert not np.any(result.valid), name
         np.testing.assert_allclose(result.plan, expected, rtol=1e-6, err_msg=name)
 
 
@@ -149,17 +172,18 @@ def test_path_pose_and_projection_invert_each_other_on_an_arc():
     path, valid = jnp.asarray(path), jnp.asarray(s <= 60.0)
     stations = jnp.asarray([0.05, 12.34, 40.0, 59.9], jnp.float32)
     offsets = jnp.asarray([0.0, 1.0, -1.5, 0.7], jnp.float32)
-    pose = jax.vmap(lambda q: baselines.path_pose(path, valid, q, spacing=spacing))(stations)
+    pose_at = jax.jit(jax.vmap(lambda q: baselines.path_pose(path, valid, q, spacing=spacing)))
+    pose = pose_at(stations)
     np.testing.assert_allclose(pose[:, 2], stations / radius, atol=1e-4)
     np.testing.assert_allclose(np.hypot(pose[:, 0], pose[:, 1] - radius), radius, atol=1e-3)
     points = pose[:, :2] + offsets[:, None] * np.stack([-np.sin(pose[:, 2]),
                                                         np.cos(pose[:, 2])], axis=-1)
-    station, lateral, _ = baselines.project_on_path(points, path, valid, spacing=spacing)
+    station, lateral, _ = jax.jit(functools.partial(baselines.project_on_path, spacing=spacing))(
+        points, path, valid)
     np.testing.assert_allclose(station, stations, atol=0.02)
     np.testing.assert_allclose(lateral, offsets, atol=0.02)
     # Past the valid end the pose continues straight along the last segment.
-    beyond = baselines.path_pose(path, valid, jnp.float32(70.0), spacing=spacing)
-    end = baselines.path_pose(path, valid, jnp.float32(60.0), spacing=spacing)
+    end, beyond = pose_at(jnp.asarray([60.0, 70.0]))
     np.testing.assert_allclose(end, path[600, :3], atol=1e-5)
     np.testing.assert_allclose(np.hypot(*(beyond[:2] - end[:2])), 10.0, atol=1e-3)
     np.testing.assert_allclose(beyond[2], end[2], atol=1e-6)
@@ -169,7 +193,7 @@ def test_path_pose_and_projection_invert_each_other_on_an_arc():
 
 def test_idm_accelerates_towards_the_limit_on_a_free_road():
     plan, valid = _IDM(_road_scene(speed=8.0))
-    speeds = _speeds(plan, 8.0)
+    speeds = _speeds(plan)
     assert bool(valid)
     assert np.all(np.diff(speeds) > -1e-3)  # never brakes
     assert speeds[-1] > 12.0 and speeds.max() <= 15.0 + 1e-3
@@ -181,7 +205,7 @@ def test_idm_stops_behind_a_stopped_car_and_ignores_the_next_lane():
     plan, _ = _IDM(_road_scene([(car_x, 0.0, 0.0, 0.0)], speed=10.0))
     gaps = car_x - 0.5 * AGENT_LENGTH - (np.asarray(plan[:, 0]) + FRONT)
     assert gaps.min() >= BASE.idm.min_gap - 0.05
-    assert _speeds(plan, 10.0)[-10:].max() < 0.5  # (IDM creeps up to s0 asymptotically)
+    assert _speeds(plan)[-10:].max() < 0.5  # (IDM creeps up to s0 asymptotically)
     assert gaps[-1] < BASE.idm.min_gap + 1.0  # it did close up, not stop far away
     # The same car in the adjacent lane is not a leader: the plan equals the free-road one.
     beside, _ = _IDM(_road_scene([(car_x, 3.5, 0.0, 0.0)], speed=10.0))
@@ -288,18 +312,25 @@ def test_tpp_plans_with_the_fixed_weights(params):
     assert float(weights[-1]) == planners.TPP_COLLISION_WEIGHT  # tiny learns its collision weight
     np.testing.assert_array_equal(weights[4:-1], 0.0)
     inputs = _inputs(0)
-    tree = jax.jit(jax.vmap(lambda s, w: dtpp_plan(params, s, cfg=CFG, prune=False,
-                                                   weights_override=w), in_axes=(0, None)))
-    fixed = tree(inputs.scene, weights)
+    tpp_planner = jax.vmap(planners.make_planner("tpp", cfg=CFG), in_axes=(None, 0, 0))
+    tree = jax.vmap(lambda s, w: dtpp_plan(params, s, cfg=CFG, prune=False, weights_override=w),
+                    in_axes=(0, None))
+
+    @jax.jit  # one compilation for both (the no-pruning tree compiles slowly)
+    def both(inputs, keys, w):
+        return tpp_planner(params, inputs, keys), tree(inputs.scene, w)
+
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    tpp_planner = jax.jit(jax.vmap(planners.make_planner("tpp", cfg=CFG), in_axes=(None, 0, 0)))
-    tpp = tpp_planner(params, inputs, keys)
+    tpp, fixed = both(inputs, keys, weights)
     np.testing.assert_array_equal(tpp.plan, fixed.plan)
     assert bool(np.all(tpp.valid)) and tpp.plan.shape == (2, 80, 3)
-    other = tpp_planner(params, _inputs(1), keys)
-    assert np.all(np.isfinite(other.plan)) and tpp_planner._cache_size() == 1
     np.testing.assert_array_equal(fixed.tree.second_aux.cost.weights,
                                   np.broadcast_to(weights, (2, weights.shape[0])))
-    # The weights are really used: more weight on progress changes the branch scores.
-    eager = tree(inputs.scene, weights.at[0].set(5.0))
-    assert not np.allclose(eager.tree.second_scores, fixed.tree.second_scores, equal_nan=True)
+    # The weights are really used: more weight on progress changes the branch scores (and
+    # the tpp planner ignores the argument).
+    tpp_again, progress_heavy = both(inputs, keys, weights.at[0].set(5.0))
+    np.testing.assert_array_equal(tpp_again.plan, tpp.plan)
+    valid = np.asarray(fixed.tree.second_stage.valid)
+    assert not np.allclose(np.asarray(progress_heavy.tree.second_scores)[valid],
+                           np.asarray(fixed.tree.second_scores)[valid])
+    assert both._cache_size() == 1

@@ -1,0 +1,104 @@
+"""Training-step benchmark: wall time of one jitted make_train_step call at batch B.
+
+    python -m bench.bench_train [--configs reference,cpu] [--dtypes float32,bfloat16]
+                                [--batch 16] [--xla individual_dot,default] [--out FILE]
+
+The batch is the shared nuPlan samples repeated to B when present (../shared/data/
+nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
+dtpp_jax.training.step.make_train_step with dtpp_jax.training.optim.make_optimizer, jitted
+with params and optimizer state donated as a training loop would. Reports the median over
+repeats after warm-up, compile time, the step's FLOPs (XLA cost analysis) and GFLOP/s,
+beside the machine's matmul peak measured in the same run. Prints JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import configs
+from bench.common import compiler_options, emit, machine, matmul_peak, time_call
+from dtpp_jax import model
+from dtpp_jax.config import replace
+from dtpp_jax.scene import stack
+from dtpp_jax.training.optim import make_optimizer
+from dtpp_jax.training.step import make_train_step
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+
+
+def bench_batch(cfg, batch: int):
+    """(Sample with leading [batch], source name): real nuPlan samples repeated, else synthetic."""
+    files = sorted((SHARED / "data" / "nuplan_dtpp").glob("*.npz"))
+    if files:
+        from dtpp_jax.data.nuplan import load_nuplan_npz
+
+        samples = [load_nuplan_npz(f, cfg=cfg.scene, planner_cfg=cfg.planner).sample
+                   for f in files]
+        return stack([samples[i % len(samples)] for i in range(batch)]), "nuplan"
+    from dtpp_jax.data.synthetic import synthetic_batch
+
+    return stack(synthetic_batch(0, batch, scene_cfg=cfg.scene)), "synthetic"
+
+
+def step_timing(cfg, batch: int, repeats: int, xla: str) -> dict:
+    """Compile and time one training step for `cfg` at `batch` samples."""
+    params = model.init_params(jax.random.PRNGKey(0), cfg)
+    optimizer = make_optimizer(cfg.optim, steps_per_epoch=1000)
+    opt_state = optimizer.init(params)
+    samples, source = bench_batch(cfg, batch)
+    samples = jax.tree_util.tree_map(jnp.asarray, samples)
+    step = jax.jit(make_train_step(cfg, optimizer), compiler_options=compiler_options(xla))
+    key = jax.random.PRNGKey(1)
+    start = time.perf_counter()
+    compiled = step.lower(params, opt_state, samples, key).compile()
+    compile_s = time.perf_counter() - start
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    state = {"params": params, "opt": opt_state}
+
+    def run():
+        # Feed each step's outputs to the next, as a training loop does.
+        state["params"], state["opt"], metrics = compiled(state["params"], state["opt"],
+                                                          samples, key)
+        return metrics["loss"]
+
+    timing = time_call(run, repeats=repeats, warmup=1)
+    loss = float(run())
+    return {"batch": batch, "data": source, "xla": xla, "compile_s": compile_s,
+            "gflop_per_step": flops / 1e9,
+            "gflops_achieved": flops / (timing["median_ms"] * 1e-3) / 1e9,
+            "loss_finite": bool(np.isfinite(loss)), **timing}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--configs", default="reference,cpu")
+    parser.add_argument("--dtypes", default="float32,bfloat16")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--xla", default="individual_dot",
+                        help="comma list of bench.common.COMPILER_OPTIONS presets")
+    parser.add_argument("--out")
+    args = parser.parse_args(argv)
+    result = {"machine": machine(), "matmul_peak": [matmul_peak(jnp.float32),
+                                                    matmul_peak(jnp.bfloat16)], "runs": []}
+    for name in args.configs.split(","):
+        for dtype in args.dtypes.split(","):
+            for xla in args.xla.split(","):
+                cfg = replace(configs.load(name), **{"model.compute_dtype": dtype})
+                run = {"config": name, "compute_dtype": dtype,
+                       **step_timing(cfg, args.batch, args.repeats, xla)}
+                result["runs"].append(run)
+                print(f"{name}/{dtype}/{xla}: train step {run['median_ms']:.0f} ms "
+                      f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
+    emit(result, args.out)
+
+
+if __name__ == "__main__":
+    main()

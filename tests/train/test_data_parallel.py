@@ -1,0 +1,60 @@
+"""Data parallelism: one step on 2 (host) devices equals one step on 1 device."""
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+SCRIPT = textwrap.dedent("""
+    import jax, numpy as np
+    from jax.sharding import Mesh
+    import configs
+    from dtpp_jax import model
+    from dtpp_jax.config import replace
+    from dtpp_jax.data.synthetic import synthetic_batch
+    from dtpp_jax.scene import stack
+    from dtpp_jax.training.optim import make_optimizer
+    from jax.sharding import NamedSharding, PartitionSpec
+    from dtpp_jax.training.step import batch_loss
+    from train.train import compile_step
+    assert len(jax.devices()) == 2, jax.devices()
+    cfg = replace(configs.load("tiny"), **{"optim.batch_size": 4})
+    batch = stack(synthetic_batch(5, 4))
+    optimizer = make_optimizer(cfg.optim, 10)
+    params = model.init_params(jax.random.PRNGKey(0), cfg)
+    results = []
+    for devices in (jax.devices()[:1], jax.devices()):
+        mesh = Mesh(np.asarray(devices), ("data",))
+        step, _, sharding = compile_step(cfg, optimizer, mesh)
+        fresh = jax.tree_util.tree_map(np.array, params)
+        new, _, metrics = step(fresh, optimizer.init(fresh), jax.device_put(batch, sharding),
+                               jax.random.PRNGKey(1))
+        grad = jax.jit(jax.grad(lambda p, b: batch_loss(p, b, jax.random.PRNGKey(1), cfg=cfg)[0]),
+                       in_shardings=(NamedSharding(mesh, PartitionSpec()), sharding))
+        grads = grad(fresh, jax.device_put(batch, sharding))
+        results.append((jax.device_get(new), jax.device_get(grads), float(metrics["loss"])))
+    (one, g1, loss1), (two, g2, loss2) = results
+    np.testing.assert_allclose(loss1, loss2, rtol=1e-5)
+    leaves = lambda t: jax.tree_util.tree_leaves(t)
+    scale = max(float(np.max(np.abs(a))) for a in leaves(g1))
+    grad_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves(g1), leaves(g2)))
+    assert grad_diff <= 1e-5 * scale + 1e-7, (grad_diff, scale)
+    # Adam's first update is lr * g / (|g| + eps): for gradients near 0 the sign decides, so
+    # parameters agree within the learning rate, and exactly where gradients are not tiny.
+    param_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves(one), leaves(two)))
+    assert param_diff <= cfg.optim.learning_rate, param_diff
+    print("max gradient difference", grad_diff, "of", scale, "parameters", param_diff,
+          "loss", loss1, loss2)
+""")
+
+
+@pytest.mark.slow
+def test_two_device_step_equals_one_device_step(jax_cache):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               DTPP_JAX_CACHE=str(jax_cache))
+    result = subprocess.run([sys.executable, "-c", SCRIPT], cwd=Path(__file__).resolve().parents[2],
+                            env=env, capture_output=True, text=True, timeout=1500)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    assert "max gradient difference" in result.stdout
