@@ -2,11 +2,15 @@
 encode, expand, predict, expand, predict, total) at batch 1, and batched throughput.
 
     python -m bench.bench_plan [--configs reference,cpu] [--dtypes float32,bfloat16]
-                               [--batches 16,64] [--out bench_plan.json]
+                               [--batches 16,64] [--xla individual_dot,default]
+                               [--agreement] [--out bench_plan.json]
 
 Inputs: the shared nuPlan scene when present (../shared/data/nuplan_dtpp), else a synthetic
 scene. Every stage is a separately jitted function on precomputed inputs; `total` is the
-whole jitted plan(). Includes the machine's matmul peak (f32, bf16) measured in the same run.
+whole jitted plan(), also reported as GFLOP/s (XLA cost analysis). Includes the machine's
+matmul peak (f32, bf16) measured in the same run. --xla picks jax.jit compiler_options presets
+(bench.common.COMPILER_OPTIONS). --agreement compares bf16 with f32 plans on the shared
+nuPlan scenes and synthetic ones (chosen node / child, plan and prediction differences).
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import configs
-from bench.common import emit, machine, matmul_peak, time_call
+from bench.common import compiler_options, emit, machine, matmul_peak, time_call
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.planner.branches import first_stage_branches
@@ -43,24 +47,26 @@ def bench_scene(cfg):
     return synthetic_sample(np.random.default_rng(0), scene_cfg=cfg.scene).scene
 
 
-def stage_timings(cfg, params, scene, repeats: int) -> dict:
+def stage_timings(cfg, params, scene, repeats: int, xla: str = "default") -> dict:
     """Batch-1 latency of each planning stage and of the whole plan()."""
     pc = cfg.planner
-    encode = jax.jit(lambda p, s: model.encode(p, s, cfg=cfg))
+    options = compiler_options(xla)
+    jit = functools.partial(jax.jit, compiler_options=options)
+    encode = jit(lambda p, s: model.encode(p, s, cfg=cfg))
     enc = encode(params, scene)
 
     def expand1(s):
         v0, a0 = initial_state(s)
         return first_stage_branches(s.paths, s.paths_valid, v0, a0, s.speed_limit, cfg=pc)
 
-    expand1 = jax.jit(expand1)
+    expand1 = jit(expand1)
     first = expand1(scene)
 
     def predict(p, e, s, traj, valid):
         pred = model.decode(p, e, s, traj, valid, cfg=cfg)
         return pred, model.branch_cost(p, e, s, traj, pred, valid, cfg=cfg)
 
-    predict = jax.jit(predict)
+    predict = jit(predict)
     _, cost1 = predict(params, enc, scene, first.traj, first.valid)
 
     def expand2(s, first, scores):
@@ -68,9 +74,12 @@ def stage_timings(cfg, params, scene, repeats: int) -> dict:
         return second_stage_branches(s.paths, s.paths_valid, first.traj[kept], kept_valid,
                                      s.speed_limit, cfg=pc)
 
-    expand2 = jax.jit(expand2)
+    expand2 = jit(expand2)
     second = expand2(scene, first, -cost1.cost)
-    full = jax.jit(functools.partial(plan, cfg=cfg))
+    full = jit(functools.partial(plan, cfg=cfg))
+    cost = full.lower(params, scene).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
     out = {
         "encode": time_call(lambda: encode(params, scene), repeats=repeats),
         "expand_stage1": time_call(lambda: expand1(scene), repeats=repeats),
@@ -81,14 +90,69 @@ def stage_timings(cfg, params, scene, repeats: int) -> dict:
                                                     second.valid), repeats=repeats),
         "total": time_call(lambda: full(params, scene), repeats=repeats),
     }
+    out["gflop_per_plan"] = flops / 1e9
+    out["gflops_achieved"] = flops / (out["total"]["median_ms"] * 1e-3) / 1e9
     return out
 
 
-def throughput(cfg, params, scene, batch: int, repeats: int) -> dict:
+def throughput(cfg, params, scene, batch: int, repeats: int, xla: str = "default") -> dict:
+    """Plans per second of jit(vmap(plan)) over `batch` copies of the scene."""
     scenes = stack([scene] * batch)
-    batched = jax.jit(jax.vmap(functools.partial(plan, cfg=cfg), in_axes=(None, 0)))
+    batched = jax.jit(jax.vmap(functools.partial(plan, cfg=cfg), in_axes=(None, 0)),
+                      compiler_options=compiler_options(xla))
     timing = time_call(lambda: batched(params, scenes), repeats=repeats, warmup=1)
-    return {"batch": batch, "plans_per_s": batch / (timing["median_ms"] * 1e-3), **timing}
+    return {"batch": batch, "plans_per_s": batch / (timing["median_ms"] * 1e-3),
+            "ms_per_plan": timing["median_ms"] / batch, **timing}
+
+
+def agreement_scenes(cfg, synthetic: int) -> list:
+    """(name, Scene) pairs: every shared nuPlan scene, then `synthetic` synthetic ones."""
+    out = []
+    for path in sorted((SHARED / "data" / "nuplan_dtpp").glob("*.npz")):
+        from dtpp_jax.data.nuplan import load_nuplan_npz
+
+        out.append((path.stem, load_nuplan_npz(path, cfg=cfg.scene,
+                                               planner_cfg=cfg.planner).sample.scene))
+    from dtpp_jax.data.synthetic import synthetic_sample
+
+    rng = np.random.default_rng(1)
+    out += [(f"synthetic_{i}", synthetic_sample(rng, scene_cfg=cfg.scene).scene)
+            for i in range(synthetic)]
+    return out
+
+
+def dtype_agreement(name: str, synthetic: int = 6, xla: str = "default") -> dict:
+    """How often bf16 changes the chosen plan vs f32 (same params), and by how much."""
+    cfgs = {d: replace(configs.load(name), **{"model.compute_dtype": d})
+            for d in ("float32", "bfloat16")}
+    params = model.init_params(jax.random.PRNGKey(0), cfgs["float32"])
+    plans = {d: jax.jit(functools.partial(plan, cfg=c), compiler_options=compiler_options(xla))
+             for d, c in cfgs.items()}
+    rows = []
+    for scene_name, scene in agreement_scenes(cfgs["float32"], synthetic):
+        ref, low = (jax.device_get(plans[d](params, scene)) for d in ("float32", "bfloat16"))
+        first_valid = np.asarray(ref.tree.first_stage.valid)
+        first_pred = np.abs(np.asarray(ref.tree.first_aux.predictions)
+                            - np.asarray(low.tree.first_aux.predictions))[first_valid]
+        same_tree = bool(np.array_equal(ref.tree.kept_index, low.tree.kept_index))
+        second_valid = np.asarray(ref.tree.second_stage.valid)
+        second_pred = (np.abs(np.asarray(ref.tree.second_aux.predictions)
+                              - np.asarray(low.tree.second_aux.predictions))[second_valid]
+                       if same_tree else np.zeros((0,)))
+        score_diff = np.abs(np.asarray(ref.tree.first_scores)
+                            - np.asarray(low.tree.first_scores))[first_valid]
+        rows.append({
+            "scene": scene_name,
+            "same_first_stage_node": bool(ref.tree.best_first_stage == low.tree.best_first_stage),
+            "same_kept_nodes": same_tree,
+            "same_plan_branch": bool(same_tree and ref.tree.best_child == low.tree.best_child),
+            "max_plan_diff_m": float(np.max(np.abs(ref.plan[:, :2] - low.plan[:, :2]))),
+            "max_stage1_prediction_diff_m": float(first_pred.max()) if first_pred.size else 0.0,
+            "max_stage2_prediction_diff_m": float(second_pred.max()) if second_pred.size else None,
+            "max_stage1_score_diff": float(score_diff.max()) if score_diff.size else 0.0,
+        })
+    return {"config": name, "scenes": rows,
+            "plan_changed": sum(not r["same_plan_branch"] for r in rows), "count": len(rows)}
 
 
 def main(argv=None) -> None:
@@ -97,23 +161,32 @@ def main(argv=None) -> None:
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--batches", default="16,64")
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--xla", default="individual_dot,default",
+                        help="comma list of bench.common.COMPILER_OPTIONS presets")
+    parser.add_argument("--agreement", action="store_true",
+                        help="also compare bf16 with f32 plans on a few scenes")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     result = {"machine": machine(), "matmul_peak": [matmul_peak(jnp.float32),
                                                     matmul_peak(jnp.bfloat16)], "runs": []}
     for name in args.configs.split(","):
         for dtype in args.dtypes.split(","):
-            cfg = replace(configs.load(name), **{"model.compute_dtype": dtype})
-            params = model.init_params(jax.random.PRNGKey(0), cfg)
-            scene = bench_scene(cfg)
-            run = {"config": name, "compute_dtype": dtype,
-                   "params": model.count_params(params),
-                   "latency_batch1": stage_timings(cfg, params, scene, args.repeats),
-                   "throughput": [throughput(cfg, params, scene, int(b), max(args.repeats // 2, 3))
-                                  for b in args.batches.split(",") if b]}
-            result["runs"].append(run)
-            print(f"{name}/{dtype}: total {run['latency_batch1']['total']['median_ms']:.1f} ms",
-                  flush=True)
+            for xla in args.xla.split(","):
+                cfg = replace(configs.load(name), **{"model.compute_dtype": dtype})
+                params = model.init_params(jax.random.PRNGKey(0), cfg)
+                scene = bench_scene(cfg)
+                run = {"config": name, "compute_dtype": dtype, "xla": xla,
+                       "params": model.count_params(params),
+                       "latency_batch1": stage_timings(cfg, params, scene, args.repeats, xla),
+                       "throughput": [throughput(cfg, params, scene, int(b),
+                                                 max(args.repeats // 2, 3), xla)
+                                      for b in args.batches.split(",") if b]}
+                result["runs"].append(run)
+                print(f"{name}/{dtype}/{xla}: total "
+                      f"{run['latency_batch1']['total']['median_ms']:.1f} ms", flush=True)
+    if args.agreement:
+        result["bf16_agreement"] = [dtype_agreement(name, xla=args.xla.split(",")[0])
+                                    for name in args.configs.split(",")]
     emit(result, args.out)
 
 

@@ -101,6 +101,7 @@ class LossConfig:
     # Label-matching: a sample counts only if its closest candidate ends within these (m).
     max_label_distance: tuple[float, float] = (1.5, 4.0)
     teacher_forcing_steps: int = 0  # keep the truth-closest node among the K for this many steps
+    wrap_heading: bool = True  # wrap heading errors in the losses (the reference does not)
     # Finite stand-in for -inf inside softmax / cross-entropy.
     masked_logit: float = -1e9
 

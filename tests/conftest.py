@@ -1,7 +1,4 @@
 """Shared test setup: strict rank promotion, float32 matmuls at full precision, fixtures."""
-import os
-from pathlib import Path
-
 import jax
 import numpy as np
 import pytest
@@ -9,18 +6,7 @@ import pytest
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_default_matmul_precision", "highest")
 
-SHARED = Path(os.environ.get("DTPP_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-GOLDEN = SHARED / "golden"
-DATA = SHARED / "data"
-NUPLAN_DIR = DATA / "nuplan_dtpp"
-SCENARIONET_DIR = DATA / "scenarionet"
-
-
-def require(path: Path) -> Path:
-    """Skip (with the reason) when a shared file or folder is absent."""
-    if not path.exists():
-        pytest.skip(f"shared data not present: {path} (set DTPP_SHARED to its folder)")
-    return path
+from shared_data import GOLDEN, NUPLAN_DIR, SCENARIONET_DIR, require  # noqa: F401
 
 
 @pytest.fixture

@@ -58,26 +58,34 @@ def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def trajectory_smooth_l1(prediction: jax.Array, truth: jax.Array, valid: jax.Array, *,
-                         beta: float) -> jax.Array:
-    """Masked mean smooth L1 over (x, y, heading); heading errors are wrapped.
+                         beta: float, wrap_heading: bool = True) -> jax.Array:
+    """Smooth L1 over (x, y, heading), summed over coordinates (and any leading axes such
+    as agents) and averaged over the T time steps: the reference's reduction, which keeps
+    the prediction term on the scale of the IRL term.
 
-    prediction, truth: (..., 3); valid: (...) bool.
+    prediction, truth: (..., T, 3); valid: (..., T) bool (masked entries contribute 0).
+    wrap_heading: wrap heading errors to (-pi, pi] (the reference does not).
     """
     error = prediction - truth
-    error = error.at[..., 2].set(wrap_angle(error[..., 2]))
-    return masked_mean(smooth_l1(error, beta), valid[..., None])
+    if wrap_heading:
+        error = error.at[..., 2].set(wrap_angle(error[..., 2]))
+    terms = jnp.where(valid[..., None], smooth_l1(error, beta), 0.0)
+    return jnp.sum(terms) / prediction.shape[-2]
 
 
 def prediction_loss(predictions: jax.Array, label: BranchLabel, agents_future: jax.Array,
-                    agents_future_valid: jax.Array, *, beta: float) -> jax.Array:
-    """Smooth L1 of the agents' futures predicted for the label branch.
+                    agents_future_valid: jax.Array, *, beta: float,
+                    wrap_heading: bool = True) -> jax.Array:
+    """Smooth L1 of the agents' futures predicted for the label branch (sum over agents and
+    coordinates, mean over the stage's T steps).
 
     predictions: (M, A_pred, T, 3); agents_future: (A, >=T, 3); agents_future_valid: (A, >=T).
     """
     num_agents, steps = predictions.shape[1], predictions.shape[2]
     predicted = predictions[label.index]
     return trajectory_smooth_l1(predicted, agents_future[:num_agents, :steps],
-                                agents_future_valid[:num_agents, :steps], beta=beta)
+                                agents_future_valid[:num_agents, :steps], beta=beta,
+                                wrap_heading=wrap_heading)
 
 
 def irl_cross_entropy(scores: jax.Array, branch_valid: jax.Array, label: BranchLabel, *,

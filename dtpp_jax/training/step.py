@@ -31,6 +31,7 @@ class SampleLosses:
     stage2_prediction: Any
     stage2_irl: Any
     aux: Any
+    aux_3s: Any
     weight_penalty: Any
     stage1_label_valid: Any
     stage2_label_valid: Any
@@ -53,7 +54,7 @@ def _stage_terms(predictions, scores, valid, label: losses.BranchLabel, sample: 
     lc = cfg.loss
     prediction = losses.prediction_loss(predictions, label, sample.truth.agents_future,
                                         sample.truth.agents_future_valid,
-                                        beta=lc.smooth_l1_beta)
+                                        beta=lc.smooth_l1_beta, wrap_heading=lc.wrap_heading)
     irl = losses.irl_cross_entropy(scores, valid, label, masked_logit=lc.masked_logit)
     best = jnp.argmax(jnp.where(valid, scores, -jnp.inf))
     return prediction, irl, (best == label.index) & label.valid
@@ -89,12 +90,19 @@ def sample_losses(params, sample: Sample, *, cfg: Config, dropout_key=None, key=
                                          t.first_stage.valid, label1, sample, cfg=cfg)
     pred2, irl2, correct2 = _stage_terms(t.second_aux.predictions, t.second_scores,
                                          t.second_stage.valid, label2, sample, cfg=cfg)
-    aux = losses.trajectory_smooth_l1(out.ego_plan_aux, truth.ego_future, truth.ego_future_valid,
-                                      beta=lc.smooth_l1_beta)
+    short = t.first_stage.traj.shape[1]
+    aux1, aux2 = (losses.trajectory_smooth_l1(out.ego_plan_aux[:n], truth.ego_future[:n],
+                                              truth.ego_future_valid[:n], beta=lc.smooth_l1_beta,
+                                              wrap_heading=lc.wrap_heading)
+                  for n in (short, truth.ego_future.shape[0]))
     penalty = losses.cost_weight_penalty(t.first_aux.cost.weights)
-    shared = lc.aux_weight * aux + lc.cost_weight_reg * penalty
-    stage1 = jnp.where(label1.valid, pred1 + lc.irl_weight * irl1, 0.0) + shared
-    stage2 = jnp.where(label2.valid, pred2 + lc.irl_weight * irl2, 0.0) + shared
+    # Per stage (the reference's calc_loss): prediction + IRL on the label branch, the
+    # auxiliary ego head over the stage's horizon, the cost-weight penalty.
+    stage1 = (jnp.where(label1.valid, pred1 + lc.irl_weight * irl1, 0.0)
+              + lc.aux_weight * aux1 + lc.cost_weight_reg * penalty)
+    stage2 = (jnp.where(label2.valid, pred2 + lc.irl_weight * irl2, 0.0)
+              + lc.aux_weight * aux2 + lc.cost_weight_reg * penalty)
+
     plan_error = jnp.linalg.norm(out.plan[:, :2] - truth.ego_future[:, :2], axis=-1)
     best_child = jnp.maximum(t.best_child, 0)
     predicted = t.second_aux.predictions[best_child]
@@ -102,12 +110,11 @@ def sample_losses(params, sample: Sample, *, cfg: Config, dropout_key=None, key=
     agent_error = jnp.linalg.norm(predicted[..., :2] - truth.agents_future[:num_agents, :, :2],
                                   axis=-1)
     agent_valid = truth.agents_future_valid[:num_agents]
-    short = cfg.planner.first_stage_horizon
-    k3 = int(round(short / cfg.scene.dt)) - 1
+    k3 = short - 1
     metrics = SampleLosses(
         total=stage1 + lc.stage2_weight * stage2,
         stage1_prediction=pred1, stage1_irl=irl1, stage2_prediction=pred2, stage2_irl=irl2,
-        aux=aux, weight_penalty=penalty,
+        aux=aux2, aux_3s=aux1, weight_penalty=penalty,
         stage1_label_valid=label1.valid, stage2_label_valid=label2.valid,
         stage1_irl_correct=correct1, stage2_irl_correct=correct2,
         plan_ade=losses.masked_mean(plan_error, truth.ego_future_valid),

@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from conftest import NUPLAN_DIR, require
+from shared_data import NUPLAN_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data.nuplan import (NUPLAN_KEYS, DataFormatError, load_nuplan_dir,
                                   load_nuplan_npz, save_nuplan_npz)

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import NUPLAN_DIR, require
+from shared_data import NUPLAN_DIR, require
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths as P
 from dtpp_jax.data.nuplan import load_nuplan_npz

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dtpp_jax.data import safe_pickle
-from conftest import SCENARIONET_DIR, require
+from shared_data import SCENARIONET_DIR, require
 
 SAMPLE = {
     "array": np.arange(6, dtype=np.float32).reshape(2, 3),

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import SCENARIONET_DIR, require
+from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import connectivity, paths, safe_pickle
 from dtpp_jax.data import scenarionet as sn

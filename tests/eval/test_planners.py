@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import configs
-from conftest import NUPLAN_DIR
+from shared_data import NUPLAN_DIR
 from dtpp_jax import model
 from dtpp_jax import scene as scene_lib
 from dtpp_jax.data.synthetic import synthetic_batch, synthetic_sample

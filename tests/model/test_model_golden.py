@@ -13,7 +13,7 @@ import pytest
 from model_helpers import golden_state, scene_from_golden
 
 import configs
-from conftest import GOLDEN, require
+from shared_data import GOLDEN, require
 from dtpp_jax import config as config_lib
 from dtpp_jax import model
 

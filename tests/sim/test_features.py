@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import SCENARIONET_DIR, require
+from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.scene import Scene

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import SCENARIONET_DIR, require
+from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import Config
 from dtpp_jax.eval.planners import make_planner
 from dtpp_jax.sim import agent_paths, rollout, world as world_lib

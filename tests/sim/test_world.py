@@ -4,7 +4,7 @@ reference paths extended along the lanes, stacking and validation; synthetic and
 import numpy as np
 import pytest
 
-from conftest import SCENARIONET_DIR, require
+from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import world as W

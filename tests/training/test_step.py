@@ -53,8 +53,10 @@ def test_sample_without_label_is_masked_not_dropped(tiny_cfg, tiny_batches):
     assert np.isfinite(float(terms.total)) and float(terms.aux) > 0.0
     # Its total is only the auxiliary terms: the label-dependent ones are masked out.
     lc = tiny_cfg.loss
-    shared = lc.aux_weight * terms.aux + lc.cost_weight_reg * terms.weight_penalty
-    np.testing.assert_allclose(float(terms.total), float(shared) * (1 + lc.stage2_weight), rtol=1e-5)
+    penalty = lc.cost_weight_reg * terms.weight_penalty
+    expected = (lc.aux_weight * terms.aux_3s + penalty
+                + lc.stage2_weight * (lc.aux_weight * terms.aux + penalty))
+    np.testing.assert_allclose(float(terms.total), float(expected), rtol=1e-5)
 
 
 def test_teacher_forcing_keeps_the_label_node(tiny_cfg, tiny_batches):
