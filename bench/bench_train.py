@@ -1,7 +1,7 @@
 """Training-step benchmark: wall time of one jitted make_train_step call at batch B.
 
     python -m bench.bench_train [--configs reference,cpu] [--dtypes float32,bfloat16]
-                                [--batch 16] [--xla individual_dot,default] [--out FILE]
+                                [--batch 16] [--xla default,individual_dot] [--out FILE]
 
 The batch is the shared nuPlan samples repeated to B when present (../shared/data/
 nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
@@ -82,7 +82,7 @@ def main(argv=None) -> None:
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--xla", default="individual_dot",
+    parser.add_argument("--xla", default="default",
                         help="comma list of bench.common.COMPILER_OPTIONS presets")
     parser.add_argument("--out")
     args = parser.parse_args(argv)

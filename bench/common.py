@@ -14,11 +14,13 @@ import jax
 import jax.numpy as jnp
 
 
-# XLA:CPU (jax 0.10) hands dots to YNNPACK; by default it also pulls neighbouring elementwise
-# ops and reductions (LayerNorm, max-pools, GELU tails) into those fusions, which the
-# profile shows running 2-6x slower than the dot alone, worst under vmap. Optimization
-# barriers are stripped before fusion, so they cannot stop it. Giving YNNPACK only the dots
-# fixes it per compilation: jax.jit(f, compiler_options=COMPILER_OPTIONS["individual_dot"]).
+# XLA:CPU (jax 0.10) hands dots to YNNPACK and by default also pulls neighbouring
+# elementwise ops and reductions (LayerNorm, max-pools, GELU tails) into those fusions; the
+# profile shows some of them running several times slower than the dot alone, worst under
+# vmap. Optimization barriers are stripped before fusion, so they cannot stop it.
+# 'individual_dot' gives YNNPACK only the dots. Measured on the loaded 2-core box: bf16
+# plan() 109 -> 84 ms, f32 plan() inconclusive (noise), the training step 2.3x SLOWER, so
+# it is an option to measure, not a default.
 COMPILER_OPTIONS = {
     "default": {},
     "individual_dot": {"xla_cpu_experimental_ynn_fusion_type":

@@ -165,6 +165,7 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     total_steps = options.steps or cfg.optim.max_steps or cfg.optim.epochs * steps_per_epoch
     optimizer = make_optimizer(cfg.optim, steps_per_epoch)
     step_fn, eval_fn, batch_sharding = compile_step(cfg, optimizer, mesh)
+    replicated = NamedSharding(mesh, PartitionSpec())
     mngr = checkpoint.manager(workdir_path / "checkpoints")
     state = init_state(cfg, optimizer, jax.random.PRNGKey(cfg.seed))
     log = MetricsLog(workdir_path)
@@ -179,7 +180,9 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
         log.path.unlink()
     (workdir_path / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     started, last = time.perf_counter(), {}
-    params, opt_state = state["params"], state["opt_state"]
+    # Commit the state to its sharding once, so the first and later calls (which see the
+    # step's own outputs) share one compiled program.
+    params, opt_state = jax.device_put((state["params"], state["opt_state"]), replicated)
     progress = tqdm(total=total_steps, initial=start, desc=f"train {cfg.name}", unit="step")
     step, out_of_time = start, False
     while step < total_steps:

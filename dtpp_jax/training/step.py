@@ -198,7 +198,8 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation) -> Tra
     """
 
     def step(params, opt_state, batch: Sample, key):
-        forcing = optimizer_step(opt_state) < cfg.loss.teacher_forcing_steps
+        forcing = (optimizer_step(opt_state) < cfg.loss.teacher_forcing_steps
+                   if cfg.loss.teacher_forcing_steps > 0 else False)
         grad_fn = jax.value_and_grad(batch_loss, has_aux=True)
         (_, metrics), grads = grad_fn(params, batch, key, cfg=cfg, train=True,
                                       teacher_forcing=forcing)

@@ -15,14 +15,13 @@ SCRIPT = textwrap.dedent("""
     from dtpp_jax.config import replace
     from dtpp_jax.data.synthetic import synthetic_batch
     from dtpp_jax.scene import stack
-    from dtpp_jax.training.optim import make_optimizer
-    from jax.sharding import NamedSharding, PartitionSpec
-    from dtpp_jax.training.step import batch_loss
+    import optax
     from train.train import compile_step
     assert len(jax.devices()) == 2, jax.devices()
     cfg = replace(configs.load("tiny"), **{"optim.batch_size": 4})
     batch = stack(synthetic_batch(5, 4))
-    optimizer = make_optimizer(cfg.optim, 10)
+    # Plain SGD with rate 1: the update IS the gradient, so equal steps mean equal gradients.
+    optimizer = optax.sgd(1.0)
     params = model.init_params(jax.random.PRNGKey(0), cfg)
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
@@ -31,22 +30,17 @@ SCRIPT = textwrap.dedent("""
         fresh = jax.tree_util.tree_map(np.array, params)
         new, _, metrics = step(fresh, optimizer.init(fresh), jax.device_put(batch, sharding),
                                jax.random.PRNGKey(1))
-        grad = jax.jit(jax.grad(lambda p, b: batch_loss(p, b, jax.random.PRNGKey(1), cfg=cfg)[0]),
-                       in_shardings=(NamedSharding(mesh, PartitionSpec()), sharding))
-        grads = grad(fresh, jax.device_put(batch, sharding))
-        results.append((jax.device_get(new), jax.device_get(grads), float(metrics["loss"])))
-    (one, g1, loss1), (two, g2, loss2) = results
+        update = jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b),
+                                        jax.device_get(new), params)
+        results.append((update, float(metrics["loss"]), float(metrics["grad_norm"])))
+    (u1, loss1, norm1), (u2, loss2, norm2) = results
     np.testing.assert_allclose(loss1, loss2, rtol=1e-5)
+    np.testing.assert_allclose(norm1, norm2, rtol=1e-5)
     leaves = lambda t: jax.tree_util.tree_leaves(t)
-    scale = max(float(np.max(np.abs(a))) for a in leaves(g1))
-    grad_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves(g1), leaves(g2)))
-    assert grad_diff <= 1e-5 * scale + 1e-7, (grad_diff, scale)
-    # Adam's first update is lr * g / (|g| + eps): for gradients near 0 the sign decides, so
-    # parameters agree within the learning rate, and exactly where gradients are not tiny.
-    param_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves(one), leaves(two)))
-    assert param_diff <= cfg.optim.learning_rate, param_diff
-    print("max gradient difference", grad_diff, "of", scale, "parameters", param_diff,
-          "loss", loss1, loss2)
+    scale = max(float(np.max(np.abs(a))) for a in leaves(u1))
+    diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves(u1), leaves(u2)))
+    assert scale > 0 and diff <= 1e-5 * scale + 1e-7, (diff, scale)
+    print("max gradient difference", diff, "of", scale, "loss", loss1, loss2)
 """)
 
 

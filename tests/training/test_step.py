@@ -6,7 +6,7 @@ import numpy as np
 from dtpp_jax.planner.branches import first_stage_branches
 from dtpp_jax.planner.plan import initial_state, run_tree
 from dtpp_jax import model
-from dtpp_jax.training.step import batch_loss, sample_losses
+from dtpp_jax.training.step import sample_losses
 from dtpp_jax.scene import index
 
 
@@ -19,11 +19,20 @@ def test_step_learns_compiles_once_and_is_deterministic(tiny_train, tiny_batches
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(p1),
                                                      jax.tree_util.tree_leaves(p2)))
     assert float(m1["loss"]) == float(m2["loss"])
-    # Smoke learning: 40 steps alternating two batches; the loss must fall by 1.5x.
+    # One update reaches every part of the model (encoder, decoder, ego head, cost).
+    for name, before in params["params"].items():
+        moved = max(float(jnp.max(jnp.abs(a - b))) for a, b in
+                    zip(jax.tree_util.tree_leaves(before),
+                        jax.tree_util.tree_leaves(p1["params"][name])))
+        assert moved > 0.0, f"no update reaches {name}"
+    for a, b in zip(jax.tree_util.tree_leaves(params["constants"]),
+                    jax.tree_util.tree_leaves(p1["constants"])):
+        np.testing.assert_array_equal(a, b)  # constants (positional encodings) never move
+    # Smoke learning: 30 steps alternating two batches; the loss must fall by 1.5x.
     first = float(m1["loss"])
     losses_seen = []
     p, s = params, opt_state
-    for i in range(40):
+    for i in range(30):
         p, s, m = step(p, s, tiny_batches[i % 2], jax.random.fold_in(key, i))
         losses_seen.append(float(m["loss"]))
         assert np.isfinite(losses_seen[-1])
@@ -31,16 +40,6 @@ def test_step_learns_compiles_once_and_is_deterministic(tiny_train, tiny_batches
     assert late < first / 1.5, f"loss {first:.3f} -> {late:.3f}: did not fall by 1.5x"
     # Compile once: two different batches of the same shape, many calls, one trace.
     assert step.traces == 1
-
-
-def test_gradients_reach_every_part_of_the_model(tiny_cfg, tiny_batches):
-    params = model.init_params(jax.random.PRNGKey(1), tiny_cfg)
-    grad = jax.jit(jax.grad(lambda p, b: batch_loss(p, b, jax.random.PRNGKey(0), cfg=tiny_cfg)[0]))
-    g = grad(params, tiny_batches[0])
-    for name, sub in g["params"].items():
-        norm = float(jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(sub))))
-        assert np.isfinite(norm), name
-        assert norm > 0.0, f"no gradient reaches {name}"
 
 
 def test_sample_without_label_is_masked_not_dropped(tiny_cfg, tiny_batches):
