@@ -6,7 +6,7 @@
 The batch is the shared nuPlan samples repeated to B when present (../shared/data/
 nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
 dtpp_jax.training.step.make_train_step with dtpp_jax.training.optim.make_optimizer, jitted
-with params and optimizer state donated as a training loop would. Reports the median over
+(no donation), each step fed the previous step's params and state. Reports the median over
 repeats after warm-up, compile time, the step's FLOPs (XLA cost analysis) and GFLOP/s,
 beside the machine's matmul peak measured in the same run. Prints JSON.
 """

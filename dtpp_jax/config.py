@@ -36,6 +36,10 @@ class ModelConfig:
     encoder_layers: int = 3
     ff_dim: int = 1024
     dropout: float = 0.1
+    # Dropout on the decoder's attention weights (the reference's nn.MultiheadAttention does
+    # it). Off lets training use the factorised scene attention (much faster on CPU); dropout
+    # on the FFN and block outputs stays.
+    attention_dropout: bool = True
     lstm_layers: int = 2
     map_mlp_dims: tuple[int, ...] = (64, 128)  # point MLP hidden widths; last layer is `dim`
     map_chunk: int = 10  # points per map token (max-pool window)

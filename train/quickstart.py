@@ -56,7 +56,7 @@ def main(argv=None) -> None:
     data_dir = default_dataset(cache, num_scenarios=args.num_scenarios, seed=args.seed)
     cfg = replace(configs.load(args.config),
                   **dict(item.split("=", 1) for item in args.set))
-    options = RunOptions(steps=10**7, time_limit_s=args.minutes * 60, eval_every=250,
+    options = RunOptions(time_limit_s=args.minutes * 60, eval_every=250,
                          checkpoint_every=250, log_every=10)
     train(cfg, str(data_dir), str(workdir / "train"), options=options)
     from train.evaluate import open_loop_report

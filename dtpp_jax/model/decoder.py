@@ -162,7 +162,9 @@ class Decoder(nn.Module):
                                        name=name)
 
         def attend_scene(qa, qt, k, v, dropout, deterministic):
-            if deterministic:  # eval: the factorised form, no (A, M, n, H, N) weights
+            if deterministic or not c.attention_dropout:
+                # The factorised form never builds the (A, M, n, H, N) weights; dropout on
+                # those weights needs them, so training uses it only without weight dropout.
                 return factorised_scene_attention(qa, qt, k, v, scene_valid=scene_valid,
                                                   branch_valid=branch_valid, compute_dtype=cdt)
             probs = scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
@@ -174,7 +176,8 @@ class Decoder(nn.Module):
             qa, qt, k, ok, mask_value=c.mask_value, compute_dtype=cdt), in_axes=(None, 0, 0, 0))
 
         def attend_ego(qa, qt, k, v, dropout, deterministic):
-            probs = dropout(per_branch(qa, qt, k, branch_valid))  # (M, A, n, H, n)
+            probs = per_branch(qa, qt, k, branch_valid)  # (M, A, n, H, n)
+            probs = dropout(probs) if c.attention_dropout else probs
             return einsum("mathj,mjhd->amthd", probs, v, cdt)
 
         scene_out = block("scene_block")(agent_tokens, tree, scene_tokens, attend_scene,

@@ -163,18 +163,31 @@ def batch_metrics(per_sample: SampleLosses) -> dict[str, jax.Array]:
     }
 
 
+def dropout_keys(key: jax.Array, count: int) -> jax.Array:
+    """`count` dropout keys of the 'rbg' PRNG derived from a (threefry) key.
+
+    Dropout draws a Bernoulli mask per activation; with threefry that random-bit generation
+    cost about half of a CPU training step, rbg makes it cheap. Deterministic in `key`.
+    """
+    keys = jax.random.split(key, 2 * count)
+    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        keys = jax.random.key_data(keys)
+    data = keys.reshape(count, 4).astype(jnp.uint32)
+    return jax.vmap(lambda d: jax.random.wrap_key_data(d, impl="rbg"))(data)
+
+
 def batch_loss(params, batch: Sample, key, *, cfg: Config, train: bool = True,
                teacher_forcing=False) -> tuple[jax.Array, dict]:
     """Mean loss over a batch (leading axis B) and its metrics dict."""
     size = batch.scene.ego_past.shape[0]
-    dropout_keys = jax.random.split(jax.random.fold_in(key, 0), size)
+    dropout_keys_ = dropout_keys(jax.random.fold_in(key, 0), size)
     tree_keys = jax.random.split(jax.random.fold_in(key, 1), size)
 
     def one(sample, dropout_key, tree_key):
         return sample_losses(params, sample, cfg=cfg, dropout_key=dropout_key if train else None,
                              key=tree_key, teacher_forcing=teacher_forcing)[0]
 
-    per_sample = jax.vmap(one)(batch, dropout_keys, tree_keys)
+    per_sample = jax.vmap(one)(batch, dropout_keys_, tree_keys)
     metrics = batch_metrics(per_sample)
     return metrics["loss"], metrics
 
