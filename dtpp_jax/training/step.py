@@ -75,8 +75,8 @@ def sample_losses(params, sample: Sample, *, cfg: Config, dropout_key=None, key=
     encoding = model.encode(params, scene, cfg=cfg, dropout_key=enc_key)
     # Stage-1 candidates depend only on the scene, so the label can be found before scoring.
     v0, a0 = initial_state(scene)
-    first = first_stage_branches(scene.paths, scene.paths_valid, v0, a0,
-                                      scene.speed_limit, cfg=cfg.planner)
+    first = first_stage_branches(scene.paths, scene.paths_valid, v0, a0, scene.speed_limit,
+                                 cfg=cfg.planner)
     label1 = losses.closest_branch(first.traj, first.valid, truth.ego_future,
                                    truth.ego_future_valid, max_distance=lc.max_label_distance[0])
     force = (label1.index, label1.valid & teacher_forcing)
