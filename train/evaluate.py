@@ -159,7 +159,7 @@ def main(argv=None) -> None:
         from train.closed_loop import closed_loop_report
 
         closed_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
-                           reactive=args.mode.endswith("_reactive") and "non" not in args.mode,
+                           reactive=args.mode == "closed_loop_reactive",
                            batch_size=args.batch)
 
 
