@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from dtpp_jax import model
 from dtpp_jax.config import Config
 from dtpp_jax.planner.plan import plan
 from dtpp_jax.scene import Sample, Scene
@@ -27,8 +28,15 @@ from dtpp_jax.training.step import sample_losses
 
 def decoded_weights(params, scene: Scene, *, cfg: Config) -> jax.Array:
     """The cost weights (W,) the model decodes for one scene (constant-weight models: the
-    same for every scene)."""
-    return plan(params, scene, cfg=cfg).tree.first_aux.cost.weights
+    same for every scene). They depend on the encoding only, so one placeholder branch
+    stands in for the tree."""
+    encoding = model.encode(params, scene, cfg=cfg)
+    steps = cfg.model.steps_per_token
+    tree = jnp.zeros((1, steps, 6), jnp.float32)
+    predictions = jnp.zeros((1, cfg.model.num_predicted_agents, steps, 3), jnp.float32)
+    cost = model.branch_cost(params, encoding, scene, tree, predictions, jnp.ones((1,), bool),
+                             cfg=cfg)
+    return cost.weights
 
 
 def irl_loss(weights: jax.Array, params, batch: Sample, *, cfg: Config) -> jax.Array:

@@ -29,6 +29,11 @@ def test_selected_branch_probability_has_a_gradient(tiny_cfg, tiny_batches):
     params = model.init_params(jax.random.PRNGKey(5), tiny_cfg)
     scene = index(tiny_batches[1], 0).scene
     weights = jax.jit(functools.partial(decoded_weights, cfg=tiny_cfg))(params, scene)
+    # The weights decoded without a tree are the ones the planner's cost uses.
+    from dtpp_jax.planner.plan import plan
+
+    in_tree = jax.jit(functools.partial(plan, cfg=tiny_cfg))(params, scene).tree.first_aux.cost.weights
+    np.testing.assert_allclose(np.asarray(weights), np.asarray(in_tree), rtol=1e-6)
     value, grad = jax.jit(jax.value_and_grad(
         functools.partial(selected_branch_probability, cfg=tiny_cfg)))(weights, params, scene)
     assert 0.0 < float(value) <= 1.0
