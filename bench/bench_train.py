@@ -7,12 +7,15 @@ The batch is the shared nuPlan samples repeated to B when present (../shared/dat
 nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
 dtpp_jax.training.step.make_train_step with dtpp_jax.training.optim.make_optimizer, jitted
 (no donation), each step fed the previous step's params and state. Reports the median over
-repeats after warm-up, compile time, the step's FLOPs (XLA cost analysis) and GFLOP/s,
-beside the machine's matmul peak measured in the same run. Prints JSON.
+repeats after warm-up, samples/s, compile time, the step's FLOPs (XLA cost analysis) and
+GFLOP/s beside the machine's matmul peak measured in the same run, and memory: the step's
+argument/output/temporary buffers (XLA memory analysis) and the process's peak RSS (which
+grows over the run: each config's figure includes the ones before). Prints JSON.
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 from pathlib import Path
 
@@ -73,7 +76,19 @@ def step_timing(cfg, batch: int, repeats: int, xla: str) -> dict:
     return {"batch": batch, "data": source, "xla": xla, "compile_s": compile_s,
             "gflop_per_step": flops / 1e9,
             "gflops_achieved": flops / (timing["median_ms"] * 1e-3) / 1e9,
-            "loss_finite": bool(np.isfinite(loss)), **timing}
+            "samples_per_s": batch / (timing["median_ms"] * 1e-3),
+            **step_memory(compiled), "loss_finite": bool(np.isfinite(loss)), **timing}
+
+
+def step_memory(compiled) -> dict:
+    """The step's device memory (XLA's buffer assignment: arguments, outputs, temporaries)
+    and this process's peak resident memory so far (MiB)."""
+    out = {"process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    analysis = compiled.memory_analysis()
+    if analysis is not None:
+        for name in ("argument", "output", "temp"):
+            out[f"step_{name}_mib"] = getattr(analysis, f"{name}_size_in_bytes") / 2**20
+    return out
 
 
 def main(argv=None) -> None:

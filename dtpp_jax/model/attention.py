@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
+from dtpp_jax.model.dropout import Dropout
 from dtpp_jax.model.layers import (FeedForward, LayerNorm, Linear, add_last, dtype_of, einsum,
                                    matmul, torch_uniform)
 
@@ -60,13 +61,13 @@ class SelfAttentionLayer(nn.Module):
         v = split_heads(Linear(dim, cdt, name="value")(x), self.num_heads)
         logits = einsum("bqhd,bkhd->bhqk", q, k, dtype_of(cdt))
         probs = masked_softmax(logits, key_valid[:, None, None, :], self.mask_value)
-        probs = nn.Dropout(self.dropout)(probs, deterministic=deterministic)
+        probs = Dropout(self.dropout)(probs, deterministic=deterministic)
         mixed = merge_heads(einsum("bhqk,bkhd->bqhd", probs, v, dtype_of(cdt)))
         attended = Linear(dim, cdt, name="out")(mixed)
-        attended = nn.Dropout(self.dropout)(attended, deterministic=deterministic)
+        attended = Dropout(self.dropout)(attended, deterministic=deterministic)
         x = LayerNorm(name="norm_1")(x + attended)
         ff = FeedForward(self.ff_dim, self.dropout, cdt, name="ffn")(x, deterministic)
-        ff = nn.Dropout(self.dropout)(ff, deterministic=deterministic)
+        ff = Dropout(self.dropout)(ff, deterministic=deterministic)
         return LayerNorm(name="norm_2")(x + ff)
 
 
@@ -120,7 +121,7 @@ class CrossAttentionBlock(nn.Module):
         q_tree = split_heads(q_tree, self.num_heads) * scale
         keys = split_heads(Linear(dim, cdt, name="key")(memory), self.num_heads)
         values = split_heads(Linear(dim, cdt, name="value")(memory), self.num_heads)
-        weights_dropout = nn.Dropout(self.dropout)
+        weights_dropout = Dropout(self.dropout)
         mixed = merge_heads(attend(q_agent, q_tree, keys, values,
                                    lambda p: weights_dropout(p, deterministic=deterministic),
                                    deterministic))

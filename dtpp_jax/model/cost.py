@@ -10,12 +10,14 @@ Features over the stage horizon T (the tree's first T steps, dt = 0.1 s):
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
-from dtpp_jax.model.layers import MLP, add_last, dtype_of, matmul, torch_uniform
+from dtpp_jax.model.layers import MLP, add_last, dtype_of, einsum, matmul, torch_uniform
 
 EGO_FEATURE_NAMES = ("speed", "acceleration", "jerk", "lateral_acceleration")
 
@@ -118,6 +120,42 @@ class PartsLinear(nn.Module):
         return add_last(total, bias)
 
 
+def _max_pooled_forward(x, kernel, compute_dtype):
+    projected = matmul(x, kernel, compute_dtype)
+    # Keeps XLA:CPU from fusing the reduction into the matmul (3-4x slower when fused).
+    projected = jax.lax.optimization_barrier(projected)
+    return jnp.max(projected, axis=1), jnp.argmax(projected, axis=1).astype(jnp.int32)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def max_pooled_matmul(x, kernel, compute_dtype=jnp.float32):
+    """max over axis 1 of x @ kernel: x (M, A, T, F), kernel (F, I) -> (M, T, I) float32.
+
+    Custom gradient: the cotangent goes to the first maximising row (autodiff would split
+    exact ties; the only ties here are identical rows of invalid agents, whose inputs are
+    zero, so the kernel gradient is the same). Written out as two einsums, it avoids the
+    (M*A*T, I) transpose copy that XLA:CPU builds for the autodiff backward.
+    """
+    return _max_pooled_forward(x, kernel, compute_dtype)[0]
+
+
+def _max_pooled_fwd(x, kernel, compute_dtype):
+    out, winner = _max_pooled_forward(x, kernel, compute_dtype)
+    return out, (x, kernel, winner)
+
+
+def _max_pooled_bwd(compute_dtype, residuals, g):
+    x, kernel, winner = residuals
+    rows = jax.lax.broadcasted_iota(jnp.int32, (1, x.shape[1], 1, 1), 1)
+    spread = jnp.where(rows == winner[:, None], g[:, None], 0.0)  # (M, A, T, I)
+    grad_kernel = einsum("matf,mati->fi", x, spread, compute_dtype)
+    grad_x = einsum("mati,fi->matf", spread, kernel, compute_dtype)
+    return grad_x.astype(x.dtype), grad_kernel.astype(kernel.dtype)
+
+
+max_pooled_matmul.defvjp(_max_pooled_fwd, _max_pooled_bwd)
+
+
 class MaxPooledLinear(nn.Module):
     """max over axis 1 of (x @ W + b), computed as max(x @ W) + b (exact: adding a constant
     is monotone). __call__(x (M, A, T, F)) -> (M, T, features). Params as Linear.
@@ -131,10 +169,7 @@ class MaxPooledLinear(nn.Module):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
         bias = self.param("bias", torch_uniform(fan_in), (self.features,))
-        projected = matmul(x, kernel, dtype_of(self.compute_dtype))
-        # Keeps XLA:CPU from fusing the reduction into the matmul (3-4x slower when fused).
-        projected = jax.lax.optimization_barrier(projected)
-        return add_last(jnp.max(projected, axis=1), bias)
+        return add_last(max_pooled_matmul(x, kernel, dtype_of(self.compute_dtype)), bias)
 
 
 class CostNet(nn.Module):

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
+from dtpp_jax.model.dropout import Dropout
+
 LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
 
 
@@ -156,5 +158,5 @@ class FeedForward(nn.Module):
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
         h = gelu(Linear(self.ff_dim, self.compute_dtype, name="linear_in")(x))
-        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = Dropout(self.dropout)(h, deterministic=deterministic)
         return Linear(x.shape[-1], self.compute_dtype, name="linear_out")(h)

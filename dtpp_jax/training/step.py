@@ -218,7 +218,7 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation) -> Tra
                                       teacher_forcing=forcing)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
         return params, opt_state, metrics
 
     return step
