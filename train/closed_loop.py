@@ -38,14 +38,15 @@ FIGURE_SCENES = 3
 
 
 def load_worlds(data_dir: str | Path, *, cfg: Config, num_steps: int, max_scenes: int = 0,
-                world_cfg: world_lib.WorldConfig = world_lib.WorldConfig()):
-    """([(file, SimScenario, steps)], [(file, reason)]) for the scenarios under data_dir."""
+                world_cfg: world_lib.WorldConfig = world_lib.WorldConfig(), files=None):
+    """([(file, SimScenario, steps)], [(file, reason)]) for the scenarios under data_dir
+    (or exactly `files`, a list of .pkl paths, when given)."""
     folder = Path(data_dir)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: not a directory of ScenarioNet .pkl files")
     t0 = cfg.scene.history_steps - 1
     worlds, failures = [], []
-    for file in sorted(folder.rglob("*.pkl")):
+    for file in sorted(folder.rglob("*.pkl")) if files is None else [Path(f) for f in files]:
         if max_scenes and len(worlds) >= max_scenes:
             break
         try:
@@ -167,9 +168,10 @@ def planner_params(cfg: Config, checkpoint_dir: str | None, planners) -> tuple[o
 def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out_dir: Path, *,
                        planners=("log_replay", "constant_velocity"), reactive: bool = False,
                        batch_size: int = 8, max_scenes: int = 0, num_steps: int = 150,
-                       lane_half_width: float = rollout.LANE_HALF_WIDTH_M) -> dict:
+                       lane_half_width: float = rollout.LANE_HALF_WIDTH_M, files=None) -> dict:
     """Closed-loop evaluation of several planners (module docstring); returns the JSON dict.
 
+    files: evaluate exactly these .pkl files (e.g. a held-out split) instead of data_dir's.
     lane_half_width: m, the metrics' lane strips (the drivable area; sim.rollout).
     """
     unknown = [p for p in planners if p not in PLANNERS]
@@ -177,7 +179,8 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
         raise ValueError(f"unknown planner(s) {unknown}; expected some of {PLANNERS}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    worlds, failures = load_worlds(data_dir, cfg=cfg, num_steps=num_steps, max_scenes=max_scenes)
+    worlds, failures = load_worlds(data_dir, cfg=cfg, num_steps=num_steps, max_scenes=max_scenes,
+                                   files=files)
     for file, reason in failures:
         print(f"skipped {file}: {reason}")
     if not worlds:
