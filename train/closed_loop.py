@@ -172,7 +172,7 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
     """Closed-loop evaluation of several planners (module docstring); returns the JSON dict.
 
     files: evaluate exactly these .pkl files (e.g. a held-out split) instead of data_dir's.
-    lane_half_width: m, the metrics' lane strips (the drivable area; sim.rollout).
+    lane_half_width: m, the metrics' lane half width where the map gives none (sim.rollout).
     """
     unknown = [p for p in planners if p not in PLANNERS]
     if unknown:
@@ -188,7 +188,7 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
     params, origin = planner_params(cfg, checkpoint_dir, planners)
     mode = "CL-R" if reactive else "CL-NR"
     report = {"mode": mode, "data": str(data_dir), "params": origin,
-              "lane_half_width_m": lane_half_width,
+              "fallback_lane_half_width_m": lane_half_width,
               "skipped": [{"file": f, "reason": r} for f, r in failures], "planners": {}}
     figures = []
     for name in planners:
@@ -203,7 +203,8 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
     table = _table(report, mode)
     (out_dir / "closed_loop.md").write_text(
         f"# Closed loop ({mode}) on {data_dir}\n\n{len(worlds)} scenes, {len(failures)} "
-        f"skipped; DTPP params: {origin}; lane half width {lane_half_width} m.\n\n{table}"
+        f"skipped; DTPP params: {origin}; drivable area: lane strips of the map's widths "
+        f"({lane_half_width} m half width where it has none) and road corridors.\n\n{table}"
         "\n![rollouts](rollouts.png)\n")
     from dtpp_jax.eval.plots import save_rollout_figure
 
@@ -251,7 +252,8 @@ def main(argv=None) -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--max-scenes", type=int, default=0)
     parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--lane-half-width", type=float, default=rollout.LANE_HALF_WIDTH_M)
+    parser.add_argument("--lane-half-width", type=float, default=rollout.LANE_HALF_WIDTH_M,
+                        help="m, the lane half width where the map gives none")
     args = parser.parse_args(argv)
     import configs
 

@@ -289,6 +289,9 @@ class PreparedScenario:
     tracks: _Tracks
     lanes: _Lanes
     crosswalks: list[np.ndarray]  # C x (N_i, 2) outlines, world frame
+    # The normalised map features (feature id -> dict), for geometry read on demand (lane
+    # widths, road edges: dtpp_jax.sim.drivable_map).
+    map_features: Mapping = dataclasses.field(default_factory=dict, repr=False)
 
 
 def prepare_scenario(scenario: Mapping, *, source: str = "scenario",
@@ -309,7 +312,8 @@ def prepare_scenario(scenario: Mapping, *, source: str = "scenario",
         tracks=_stack_tracks(sd["tracks"], sd["length"], _time_step(meta)),
         lanes=_stack_lanes(sd, lane_types, ignore_speed_limits=meta.get("dataset") == "nuscenes"),
         crosswalks=[f["polygon"] for f in sd["map_features"].values()
-                    if f["type"] == CROSSWALK_TYPE])
+                    if f["type"] == CROSSWALK_TYPE],
+        map_features=sd["map_features"])
 
 
 def _time_step(meta: Mapping) -> float:

@@ -1,8 +1,11 @@
 """Lane-centreline paths of the reactive (IDM) agents, chosen once at t0 (host side, numpy).
 
 For each vehicle present at t0 in a SimScenario (world frame, metres, radians):
-- its lane: the world lane point nearest the vehicle's box centre among points within
-  MATCH_DISTANCE_M whose segment heads within MATCH_HEADING_RAD of the vehicle's heading;
+- its lane: the world lane point nearest the vehicle's box centre among points within the
+  lane's half width there (SimScenario.lane_half_widths; at most MATCH_DISTANCE_M) whose
+  segment heads within MATCH_HEADING_RAD of the vehicle's heading: a vehicle must be IN a
+  lane, as nuPlan's IDM agents are, so a car parked beside the lane is not pulled onto its
+  centreline (where its box could overlap the ego);
 - the path starts BACK_M behind the vehicle's projection on that lane (so its arc length s
   starts positive), runs along the lane, then along successors chosen as the straightest
   (smallest heading change at the joint, no lane twice), and is resampled every `spacing` m
@@ -25,7 +28,7 @@ from flax import struct
 from dtpp_jax.sim.idm import AgentPaths
 from dtpp_jax.sim.world import NO_LANE, SimScenario
 
-MATCH_DISTANCE_M = 2.0  # box centre to lane centre line
+MATCH_DISTANCE_M = 2.0  # box centre to lane centre line, at most (and within the half width)
 MATCH_HEADING_RAD = np.pi / 4
 BACK_M = 5.0  # the path starts this far behind the vehicle
 MIN_TARGET_SPEED_MPS = 0.1
@@ -112,6 +115,8 @@ class _LaneTable:
         valid = np.asarray(world.lanes_valid)
         lanes = np.asarray(world.lanes, np.float64)
         self.lines = [lanes[k, valid[k], :2] for k in range(len(valid))]
+        widths = np.asarray(world.lane_half_widths, np.float64)
+        half = [widths[k, valid[k]] for k in range(len(valid))]
         self.successors = [[int(j) for j in row if j != NO_LANE]
                            for row in np.asarray(world.lane_successors)]
         limit = np.asarray(world.lane_speed_limit, np.float64)
@@ -125,6 +130,9 @@ class _LaneTable:
             np.zeros((0, 2))
         self.deltas = np.concatenate([np.diff(self.lines[k], axis=0) for k in usable]) if usable \
             else np.zeros((0, 2))
+        # A segment's match radius: the lane's half width at its first point, capped.
+        self.match_radius = np.minimum(np.concatenate([half[k][:-1] for k in usable]),
+                                       MATCH_DISTANCE_M) if usable else np.zeros((0,))
 
 
 def _agent_line(state: np.ndarray, lanes: _LaneTable, reach: float
@@ -171,7 +179,7 @@ def _match_lane(xy: np.ndarray, heading: float, lanes: _LaneTable
     foot = lanes.starts + t[:, None] * lanes.deltas
     distance = np.linalg.norm(foot - xy, axis=1)
     turn = np.abs(_wrap(np.arctan2(lanes.deltas[:, 1], lanes.deltas[:, 0]) - heading))
-    distance = np.where((turn <= MATCH_HEADING_RAD) & (distance <= MATCH_DISTANCE_M),
+    distance = np.where((turn <= MATCH_HEADING_RAD) & (distance <= lanes.match_radius),
                         distance, np.inf)
     best = int(np.argmin(distance))
     if not np.isfinite(distance[best]):

@@ -24,10 +24,12 @@ Every step k (0 = t0; world step H + k):
 After the scan (T = num_steps + 1 rows, steps 0 .. num_steps) the metrics' Rollout is built:
 expert = the logged rear axle (filled as above), speed limit of the lane under the ego's box
 centre where known, route = world.route, and a MetricMap of the METRIC_LANES lanes nearest the
-simulated ego path with a constant half width of `lane_half_width` (1.75 m: SimScenario carries
-no lane widths and no drivable polygons, so the drivable area is the union of lane strips; one
-all-invalid polygon is passed). A lane counts as an intersection lane when it has a traffic
-light observed in the window, has two or more predecessors, or branches off a fork.
+simulated ego path with the world's per-point half widths where the source has them
+(world.lane_half_width_known) and `lane_half_width` (1.75 m) elsewhere, and the world's
+drivable polygons (road corridors near the logged path, sim.drivable_map) passed through: the
+drivable area is the union of the lane strips and those polygons. A lane counts as an
+intersection lane when it has a traffic light observed in the window, has two or more
+predecessors, or branches off a fork.
 Units: metres, seconds, m/s, radians; world frame of the SimScenario.
 """
 from __future__ import annotations
@@ -110,6 +112,7 @@ def simulate(planner_fn: Callable, params, world: SimScenario, key,
         num_steps); world.t0_index must equal scene_cfg.history_steps (as the builder makes).
       key: PRNG key; step k uses fold_in(key, k).
       agents: ReactiveAgents of this world (required when reactive).
+      lane_half_width: m, the metrics' half width of lane points without a source width.
     Returns: ClosedLoopOutput. Raises ValueError (static checks) for too few world steps or
       reactive without agents.
     """
@@ -328,7 +331,8 @@ def build_rollout(world: SimScenario, ego_rows, objects, objects_valid, expert, 
 def metric_map(world: SimScenario, ego_xy, *, num_lanes: int = METRIC_LANES,
                half_width: float = LANE_HALF_WIDTH_M):
     """MetricMap of the `num_lanes` world lanes nearest the ego path (T, 2) and their world
-    rows (num_lanes,); unpicked slots are all-invalid lanes."""
+    rows (num_lanes,); unpicked slots are all-invalid lanes. Half widths (m): the world's
+    where known, `half_width` elsewhere; the world's drivable polygons (G, V, 2) as they are."""
     lanes_xy, lanes_valid = world.lanes[..., :2], world.lanes_valid
     sampled = ego_xy[::5]  # every 0.5 s is enough to find the lanes the ego passes
     gaps = jnp.min(jnp.where(lanes_valid[None], jnp.sum(
@@ -338,12 +342,14 @@ def metric_map(world: SimScenario, ego_xy, *, num_lanes: int = METRIC_LANES,
     _, rows = jax.lax.top_k(jnp.where(usable, -gaps, -jnp.inf), count)
     picked = usable[rows]
     valid = lanes_valid[rows] & picked[:, None]
+    widths = jnp.where(world.lane_half_width_known, world.lane_half_widths,
+                       jnp.float32(half_width))[rows]
     lane_map = MetricMap(
         lane_centerlines=jnp.where(valid[..., None], lanes_xy[rows], 0.0),
-        lane_half_widths=jnp.full(valid.shape, half_width, jnp.float32), lane_valid=valid,
+        lane_half_widths=widths.astype(jnp.float32), lane_valid=valid,
         lane_in_intersection=intersection_lanes(world)[rows] & picked,
-        drivable_polygons=jnp.zeros((1, 4, 2), jnp.float32),
-        drivable_polygons_valid=jnp.zeros((1, 4), bool))
+        drivable_polygons=world.drivable_polygons,
+        drivable_polygons_valid=world.drivable_polygons_valid)
     return lane_map, jnp.where(picked, rows, -1)
 
 

@@ -19,6 +19,12 @@ the window; lanes (drivable types, as cut_sample) and crosswalks within `map_rad
 ego's logged rear axle from t0 to the end of the window. When more exist than the maxima, the
 nearest are kept and the excess is counted in `truncated` (never silently): see
 TRUNCATION_KINDS and `truncation_report`.
+
+Drivable map (dtpp_jax.sim.drivable_map): every lane point carries a half width from the
+source where it has one (native Waymo `width`, nuScenes lane polygons, SUMO `lane_width_m`),
+else drivable_map.DEFAULT_HALF_WIDTH_M (1.75 m), with a mask of which are known; the road
+corridors of the lanes near the ego's logged path from t0 (the lane centrelines widened to the
+road edges, capped) are the drivable polygons, as quads.
 """
 from __future__ import annotations
 
@@ -32,11 +38,12 @@ from flax import struct
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.sim import drivable_map
 
 EGO_LOG_COLUMNS = ("x", "y", "heading", "vx", "vy", "ax", "ay")  # rear axle; body-frame v, a
 OBJECT_COLUMNS = ("x", "y", "heading", "vx", "vy", "length", "width")  # centre; world v
 TRUNCATION_KINDS = ("objects", "lanes", "lane_points", "successors", "crosswalks",
-                    "route_points")
+                    "route_points", "drivable_polygons")
 NO_LANE = -1  # successor padding / missing index
 _UNKNOWN_LIGHT = 3  # column of "unknown" in [green, yellow, red, unknown]
 ROUTE_BACK_M = 10.0  # the expert route starts this far behind the ego (reversing shows)
@@ -65,6 +72,10 @@ class WorldConfig:
     object_radius_m: float = 150.0
     map_radius_m: float = 100.0  # 80 m scene radius + room for the ego to leave its log
     route_lookahead_steps: int = 80  # route lanes: matched up to this far past the window
+    max_drivable_polygons: int = 1024  # G road-corridor quads (the shared scenes need <= 813)
+    corridor_spacing_m: float = 2.0  # lane samples of the corridors, at most this far apart
+    corridor_cap_m: float = 5.0  # the widest a corridor reaches either side of its lane
+    drivable_radius_m: float = 20.0  # corridors kept within this of the ego's logged path
 
 
 @struct.dataclass
@@ -90,8 +101,12 @@ class SimScenario:
       lane_lights: (L, T, 4) bool traffic-light one-hot [green, yellow, red, unknown].
       lane_successors: (L, max_successors) int32 world lane rows, -1 padding.
       lane_on_route: (L,) bool, the expert drives along it (or a recorded neighbour).
+      lane_half_widths: (L, Q) f32 m, half width at each lane point (the default 1.75 m where
+        the source has none); lane_half_width_known: (L, Q) bool, from the source.
       crosswalks: (C, Qc, 3) f32 closed outline resampled to Qc = crosswalk_points (x, y,
         heading); crosswalks_valid: (C, Qc) bool.
+      drivable_polygons: (G, 4, 2) f32 road-corridor quads x, y (module docstring);
+        drivable_polygons_valid: (G, 4) bool, whole rows (padding all False).
       paths: (P, S_world, 4) f32 [x, y, yaw, curvature] every 0.1 m, built at t0 from the
         ego pose; paths_valid: (P, S_world) bool prefix.
       route: (R, 2) f32 expert route centreline (route_spacing_m); route_valid: (R,) bool.
@@ -119,8 +134,12 @@ class SimScenario:
     lane_lights: Any
     lane_successors: Any
     lane_on_route: Any
+    lane_half_widths: Any
+    lane_half_width_known: Any
     crosswalks: Any
     crosswalks_valid: Any
+    drivable_polygons: Any
+    drivable_polygons_valid: Any
     paths: Any
     paths_valid: Any
     route: Any
@@ -204,7 +223,9 @@ def sim_scenario_from_scenarionet(scenario: Mapping | sn.PreparedScenario, *, nu
     route_lanes = sn._route_lanes(prep.lanes, tracks, ego, t0, np.arange(
         t0 + 1, t0 + 1 + num_steps + cfg.route_lookahead_steps))
     objects, object_cut = _objects(tracks, ego, steps, origin, cfg)
-    lanes, lane_cuts = _lanes(prep.lanes, steps, origin, driven, route_lanes, cfg)
+    lanes, lane_cuts = _lanes(prep.lanes, steps, origin, driven, route_lanes, cfg,
+                              prep.map_features, prep.source)
+    drivable, drivable_cut = _drivable_polygons(prep, origin, driven, cfg)
     crosswalks, crosswalk_cut = _crosswalks(prep.crosswalks, origin, driven, cfg, scene_cfg)
     pose = np.array([*(rear[t0] - origin), paths.wrap_angle(tracks.heading[ego, t0])])
     ref = _world_paths(prep, tracks, ego, t0, pose, origin, route_lanes, cfg, scene_cfg,
@@ -214,9 +235,10 @@ def sim_scenario_from_scenarionet(scenario: Mapping | sn.PreparedScenario, *, nu
     world = SimScenario(
         origin=origin.astype(np.float32), t0_index=np.int32(pre),
         history_available=np.int32(min(t0, pre)), **ego_part, **objects, **lanes,
-        **crosswalks, paths=ref.paths, paths_valid=ref.valid, route=route,
+        **crosswalks, **drivable, paths=ref.paths, paths_valid=ref.valid, route=route,
         route_valid=route_valid,
-        truncated=np.array([object_cut, *lane_cuts, crosswalk_cut, route_cut], np.int32))
+        truncated=np.array([object_cut, *lane_cuts, crosswalk_cut, route_cut, drivable_cut],
+                           np.int32))
     return world.validate(source=f"{prep.source} (ego {ego_id}, t0={t0})")
 
 
@@ -296,8 +318,10 @@ def _objects(tracks, ego: int, steps: np.ndarray, origin: np.ndarray, cfg: World
 
 
 def _lanes(lanes, steps: np.ndarray, origin: np.ndarray, driven: np.ndarray,
-           route: list[int], cfg: WorldConfig) -> tuple[dict[str, np.ndarray], list[int]]:
-    """Lane fields of SimScenario and the counts [lanes, lane_points, successors] cut."""
+           route: list[int], cfg: WorldConfig, features: Mapping, source: str
+           ) -> tuple[dict[str, np.ndarray], list[int]]:
+    """Lane fields of SimScenario and the counts [lanes, lane_points, successors] cut.
+    features: the map features (lane widths are read from those of lanes.ids)."""
     count, q = cfg.max_lanes, cfg.lane_points
     if len(lanes.ids):
         nearest = np.minimum.reduceat(_min_distance(lanes.points, driven), lanes.starts)
@@ -313,17 +337,26 @@ def _lanes(lanes, steps: np.ndarray, origin: np.ndarray, driven: np.ndarray,
            "lane_speed_limit_valid": np.zeros((count,), bool),
            "lane_lights": np.zeros((count, len(steps), 4), bool),
            "lane_successors": np.full((count, cfg.max_successors), NO_LANE, np.int32),
-           "lane_on_route": np.zeros((count,), bool)}
+           "lane_on_route": np.zeros((count,), bool),
+           "lane_half_widths": np.full((count, q), drivable_map.DEFAULT_HALF_WIDTH_M, np.float32),
+           "lane_half_width_known": np.zeros((count, q), bool)}
     out["lane_lights"][..., _UNKNOWN_LIGHT] = True
     resampled = successor_cut = 0
     route_set = set(int(k) for k in route)
     for r, k in enumerate(keep):
         xy = lanes.polylines[k] - origin
+        feature = features.get(lanes.ids[k]) if features else None
+        half, known = (drivable_map.lane_half_widths(
+            feature, lanes.polylines[k], where=f"{source}: map_features[{lanes.ids[k]!r}]")
+            if feature is not None else _unknown_widths(len(xy)))
         if len(xy) > q:
+            half, known = _resampled_widths(xy, half, known, q)
             xy, heading = sn._resample(xy, q)  # by arc length, ends kept
             resampled += 1
         else:
             heading = sn._segment_headings(xy)
+        out["lane_half_widths"][r, : len(xy)] = half
+        out["lane_half_width_known"][r, : len(xy)] = known
         out["lanes"][r, : len(xy)] = np.concatenate([xy, heading[:, None]], axis=1)
         out["lanes_valid"][r, : len(xy)] = True
         out["lane_index"][r] = k
@@ -338,6 +371,34 @@ def _lanes(lanes, steps: np.ndarray, origin: np.ndarray, driven: np.ndarray,
         out["lane_successors"][r, : len(nexts)] = nexts
         out["lane_on_route"][r] = int(k) in route_set
     return out, [lane_cut, resampled, successor_cut]
+
+
+def _unknown_widths(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(count,) default half widths, (count,) all unknown (a lane without its feature)."""
+    return np.full(count, drivable_map.DEFAULT_HALF_WIDTH_M), np.zeros(count, bool)
+
+
+def _resampled_widths(xy: np.ndarray, half: np.ndarray, known: np.ndarray, count: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Half widths (count,) and known mask (count,) at the arc-length samples of
+    sn._resample(xy, count): interpolated, known where the nearer source point is."""
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    targets = np.linspace(0.0, along[-1], count)
+    return (np.interp(targets, along, half),
+            np.interp(targets, along, known.astype(np.float64)) >= 0.5)
+
+
+def _drivable_polygons(prep, origin: np.ndarray, driven: np.ndarray, cfg: WorldConfig
+                       ) -> tuple[dict[str, np.ndarray], int]:
+    """Road-corridor quads near the ego's logged path (drivable_map.corridor_quads), padded
+    to cfg.max_drivable_polygons, and the count dropped by that maximum."""
+    quads, cut = drivable_map.corridor_quads(
+        prep.lanes.polylines, drivable_map.road_edges(prep.map_features), driven,
+        count=cfg.max_drivable_polygons, spacing=cfg.corridor_spacing_m,
+        cap=cfg.corridor_cap_m, radius=cfg.drivable_radius_m)
+    g = max(cfg.max_drivable_polygons, 1)  # the metrics want G >= 1 (padding is invalid)
+    return {"drivable_polygons": _pad((quads - origin).astype(np.float32), g),
+            "drivable_polygons_valid": _pad(np.ones(quads.shape[:2], bool), g)}, cut
 
 
 def _crosswalks(polygons: list[np.ndarray], origin: np.ndarray, driven: np.ndarray,
@@ -475,13 +536,14 @@ def _expert_route(ego_log: np.ndarray, ego_valid: np.ndarray, t0_index: int,
 
 def _validate(world: SimScenario, source: str) -> None:
     """Shapes follow from ego_log (T), objects (N), lanes (L, Q), lane_successors (M),
-    crosswalks (C, Qc), paths (P, S) and route (R), each checked first for its rank."""
+    crosswalks (C, Qc), paths (P, S), route (R) and drivable_polygons (G, V), each checked
+    first for its rank; half widths must be > 0."""
     lead = np.ndim(world.ego_log) - 2
     if lead not in (0, 1):
         raise ValueError(f"{source}: field 'ego_log' has shape {np.shape(world.ego_log)}, "
                          f"expected (T, 7) (optionally with one leading batch axis)")
     base = {"objects": 3, "lanes": 3, "lane_successors": 2, "crosswalks": 3, "paths": 3,
-            "route": 2}
+            "route": 2, "drivable_polygons": 3}
     for name, rank in base.items():
         if np.ndim(getattr(world, name)) != lead + rank:
             raise ValueError(f"{source}: field {name!r} has shape "
@@ -492,6 +554,7 @@ def _validate(world: SimScenario, source: str) -> None:
     lanes, q = size("lanes", 0), size("lanes", 1)
     c, qc, p, s, r = (size("crosswalks", 0), size("crosswalks", 1), size("paths", 0),
                       size("paths", 1), size("route", 0))
+    g, v = size("drivable_polygons", 0), size("drivable_polygons", 1)
     f, b, i = np.floating, np.bool_, np.integer
     spec = {
         "origin": ((2,), f), "t0_index": ((), i), "history_available": ((), i),
@@ -503,6 +566,8 @@ def _validate(world: SimScenario, source: str) -> None:
         "lane_index": ((lanes,), i), "lane_speed_limit": ((lanes,), f),
         "lane_speed_limit_valid": ((lanes,), b), "lane_lights": ((lanes, t, 4), b),
         "lane_successors": ((lanes, m), i), "lane_on_route": ((lanes,), b),
+        "lane_half_widths": ((lanes, q), f), "lane_half_width_known": ((lanes, q), b),
+        "drivable_polygons": ((g, v, 2), f), "drivable_polygons_valid": ((g, v), b),
         "crosswalks": ((c, qc, 3), f), "crosswalks_valid": ((c, qc), b),
         "paths": ((p, s, 4), f), "paths_valid": ((p, s), b), "route": ((r, 2), f),
         "route_valid": ((r,), b), "truncated": ((len(TRUNCATION_KINDS),), i)}
@@ -517,3 +582,6 @@ def _validate(world: SimScenario, source: str) -> None:
                              f"{kind.__name__}")
         if kind is f and not np.all(np.isfinite(value)):
             raise ValueError(f"{source}: field {name!r} contains NaN or Inf")
+    if np.any(np.asarray(world.lane_half_widths) <= 0.0):
+        raise ValueError(f"{source}: field 'lane_half_widths' has values <= 0 (expected m > 0, "
+                         f"{drivable_map.DEFAULT_HALF_WIDTH_M} where unknown)")

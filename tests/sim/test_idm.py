@@ -1,4 +1,5 @@
-"""IDM agents: free road, car following, stopped leader, red stop line, removal, batching."""
+"""IDM agents: free road, car following, stopped leader, red stop line, removal, batching,
+and the leader prefilter against the full search."""
 import dataclasses
 import functools
 
@@ -144,3 +145,58 @@ def test_initial_state_from_boxes_and_path_pose_extrapolation():
     np.testing.assert_allclose(agents.v, [5.0], atol=1e-5)
     beyond = jax.jit(idm.path_pose)(paths.points[0], paths.valid[0], 12.0)  # path ends at 9.9
     np.testing.assert_allclose(beyond, [12.0, 1.0, 0.0], atol=1e-5)
+
+
+def _leaders(points, s, obstacles, candidates):
+    """leader_on_path of one agent on `points` (S, 3) at s for obstacles (O, 7), all valid."""
+    return jax.jit(functools.partial(idm.leader_on_path, cfg=CFG, candidates=candidates))(
+        points, jnp.ones(points.shape[0], bool), s, WIDTH, obstacles,
+        jnp.ones(obstacles.shape[0], bool), jnp.zeros(points.shape[0], bool))
+
+
+def test_leader_prefilter_sees_past_a_queue_in_the_next_lane():
+    # Twelve cars queue in the next lane (3.2 m to the left, some slightly skewed) between
+    # the agent and its leader 60 m ahead: more than LEADER_CANDIDATES near the strip by
+    # centre distance, none touching it; the prefilter must still find the leader.
+    points = _straight_paths(1, num_samples=400, spacing=0.5).points[0]
+    queue = [[8.0 + 4.5 * k, 3.2, 0.05 * (-1) ** k, 0.0, 0.0, 4.0, 1.9] for k in range(12)]
+    leader = [[60.0, 0.3, 0.2, 3.0, 0.0, 4.5, 2.0]]
+    obstacles = jnp.asarray(queue + leader, jnp.float32)
+    assert obstacles.shape[0] > idm.LEADER_CANDIDATES
+    full = _leaders(points, 2.0, obstacles, candidates=obstacles.shape[0])
+    fast = _leaders(points, 2.0, obstacles, candidates=idm.LEADER_CANDIDATES)
+    np.testing.assert_array_equal(fast, full)
+    assert 50.0 < float(full[0]) < 60.0 and float(full[1]) > 2.5  # the leader, not "none"
+
+
+def test_leader_prefilter_matches_the_full_search_on_random_traffic():
+    rng = np.random.default_rng(3)
+    s_curve = np.linspace(0.0, 150.0, 300)
+    xy = np.c_[s_curve, 8.0 * np.sin(s_curve / 25.0)]
+    yaw = np.arctan2(np.gradient(xy[:, 1]), np.gradient(xy[:, 0]))
+    points = jnp.asarray(np.c_[xy, yaw], jnp.float32)
+    fast_fn = jax.jit(jax.vmap(functools.partial(
+        idm.leader_on_path, cfg=CFG, candidates=idm.LEADER_CANDIDATES),
+        in_axes=(None, None, 0, None, 0, None, None)))
+    full_fn = jax.jit(jax.vmap(functools.partial(idm.leader_on_path, cfg=CFG, candidates=10**6),
+                               in_axes=(None, None, 0, None, 0, None, None)))
+    trials, count = 64, 40
+    along = rng.uniform(0.0, 150.0, (trials, count))
+    index = np.clip(np.searchsorted(s_curve, along), 0, 299)
+    # Mostly the neighbouring lanes (3.3 m either side), few cars in the agent's own lane:
+    # the leader often lies behind many cars brushing past the strip.
+    lateral = rng.choice([0.0, 3.3, -3.3], (trials, count), p=[0.04, 0.48, 0.48]) + rng.normal(
+        0.0, 0.2, (trials, count))
+    normal = np.c_[-np.sin(yaw), np.cos(yaw)][index]
+    centre = xy[index] + lateral[..., None] * normal
+    heading = yaw[index] + rng.normal(0.0, 0.15, (trials, count))
+    boxes = np.concatenate([centre, heading[..., None], rng.uniform(0, 8, (trials, count, 2)),
+                            np.full((trials, count, 1), 4.5), np.full((trials, count, 1), 2.0)],
+                           axis=-1).astype(np.float32)
+    args = (points, jnp.ones(300, bool), jnp.asarray(rng.uniform(0.0, 40.0, trials), jnp.float32),
+            WIDTH, jnp.asarray(boxes), jnp.ones(count, bool), jnp.zeros(300, bool))
+    fast, full = fast_fn(*args), full_fn(*args)
+    np.testing.assert_array_equal(fast[0], full[0])  # the same leader at the same gap ...
+    np.testing.assert_allclose(fast[1], full[1], rtol=1e-6, atol=1e-6)  # (speed: fused ulps)
+    assert np.sum(np.asarray(full[0]) < CFG.no_leader_gap) > trials // 2  # leaders were found
+    assert np.median(np.asarray(full[0])) > 30.0  # ... mostly far ahead

@@ -188,7 +188,8 @@ def test_filled_ego_log_extrapolates_at_constant_velocity(varying_world):
 
 def test_lane_paths_follow_the_straightest_successor():
     """A lane forks into a straight and a turning successor: the path takes the straight one;
-    a car with no lane nearby keeps a straight path along its heading and its speed."""
+    a car with no lane nearby keeps a straight path along its heading and its speed; a car
+    parked beside the lane (outside its half width) is not pulled onto it."""
     straight = np.stack([np.arange(0.0, 200.0, 1.0), np.zeros(200)], 1)
     angle = np.linspace(0, np.pi / 2, 60)
     turn = np.stack([100 + 30 * np.sin(angle), 30 - 30 * np.cos(angle)], 1)
@@ -201,7 +202,8 @@ def test_lane_paths_follow_the_straightest_successor():
     steps = T0 + 12
     tracks = {"ego": _track(np.tile([20.0, 0.0], (steps, 1)), np.zeros(steps)),
               "on_lane": _track(np.tile([40.0, 0.5], (steps, 1)), np.zeros(steps)),
-              "off_lane": _track(np.tile([60.0, 20.0], (steps, 1)), np.full(steps, 3.0))}
+              "off_lane": _track(np.tile([60.0, 20.0], (steps, 1)), np.full(steps, 3.0)),
+              "beside": _track(np.tile([80.0, 1.9], (steps, 1)), np.zeros(steps))}
     tracks["off_lane"]["state"]["heading"] = np.full(steps, 0.3)
     scenario = {"id": "fork", "version": "test", "length": steps, "tracks": tracks,
                 "dynamic_map_states": {}, "map_features": feats,
@@ -209,7 +211,7 @@ def test_lane_paths_follow_the_straightest_successor():
                              "ts": np.arange(steps) * 0.1}}
     world = world_lib.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=T0,
                                                     cfg=WORLD_CFG)
-    agents = agent_paths.reactive_agents(world, max_agents=3, samples=200, spacing=1.0)
+    agents = agent_paths.reactive_agents(world, max_agents=4, samples=200, spacing=1.0)
     origin = np.asarray(world.origin)
     rows = {int(r): k for k, r in enumerate(agents.rows) if r >= 0}
     tracks_of = np.asarray(world.object_track)
@@ -217,6 +219,9 @@ def test_lane_paths_follow_the_straightest_successor():
     slot = {names[tracks_of[r]]: k for r, k in rows.items()}
     lane_path = agents.paths.points[slot["on_lane"]] + np.r_[origin, 0.0]
     assert bool(agents.on_lane[slot["on_lane"]]) and not bool(agents.on_lane[slot["off_lane"]])
+    assert not bool(agents.on_lane[slot["beside"]])  # 1.9 m off a lane of half width 1.75
+    beside = agents.paths.points[slot["beside"]] + np.r_[origin, 0.0]
+    np.testing.assert_allclose(beside[:, 1], 1.9, atol=1e-3)  # stays where it is parked
     np.testing.assert_allclose(lane_path[:, 1], 0.0, atol=1e-4)  # stayed on the straight lanes
     np.testing.assert_allclose(lane_path[0, 0], 35.0, atol=1e-4)  # starts BACK_M behind
     np.testing.assert_allclose(np.diff(lane_path[:, 0]), 1.0, atol=1e-4)

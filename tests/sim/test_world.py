@@ -135,7 +135,7 @@ def test_truncation_is_counted_never_silent():
     # sits on a sample boundary: float32 positions may give one point less).
     assert abs(report.pop("route_points") - 167) <= 1
     assert report == {"objects": 26, "lanes": 1, "lane_points": 2, "successors": 0,
-                      "crosswalks": 1}
+                      "crosswalks": 1, "drivable_polygons": 0}  # no road edges: no corridors
     assert world.objects_present.sum() == 5 and world.lanes_valid[:, 0].sum() == 2
     # The nearest are the ones kept.
     full = W.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20)
