@@ -33,6 +33,14 @@ def nuplan_items(files: list[Path], writer: ShardWriter, scene_cfg: SceneConfig,
         yield record.token or file.stem, "nuplan", record.sample
 
 
+def scene_identity(scenario, file: Path, source: str = "scenarionet") -> tuple[str, str]:
+    """(dataset name, scene id "dataset:id") of a ScenarioNet scenario: the id that decides
+    its split (dtpp_jax.data.shards.split_of). `source` names the dataset when the
+    scenario's metadata does not."""
+    dataset = str(scenario.get("metadata", {}).get("dataset", source))
+    return dataset, f"{dataset}:{scenario.get('id', Path(file).stem)}"
+
+
 def scenarionet_items(files: list[Path], writer: ShardWriter, scene_cfg: SceneConfig,
                       planner_cfg: PlannerConfig, *, all_vehicles: bool,
                       stride_s: float, source: str = "scenarionet") -> Iterator:
@@ -49,8 +57,7 @@ def scenarionet_items(files: list[Path], writer: ShardWriter, scene_cfg: SceneCo
             continue
         if not samples:
             writer.skip(str(file), "no sample fits (log too short or no valid ego window)")
-        dataset = str(scenario.get("metadata", {}).get("dataset", source))
-        scene_id = f"{dataset}:{scenario.get('id', file.stem)}"
+        dataset, scene_id = scene_identity(scenario, file, source)
         for sample in samples:
             yield scene_id, dataset, sample
 

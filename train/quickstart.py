@@ -22,9 +22,12 @@ from dtpp_jax.config import replace
 from train import make_data
 from train.train import RunOptions, train
 
+SOURCE = "scenarionet"  # the make_data source the default set is converted with
 
-def default_dataset(cache: Path, *, num_scenarios: int, seed: int) -> Path:
-    """SUMO scenarios -> shards, each step reused when already complete."""
+
+def default_dataset(cache: Path, *, num_scenarios: int, seed: int) -> tuple[Path, Path]:
+    """SUMO scenarios -> shards, each step reused when already complete.
+    Returns (the scenario folder, the shards folder)."""
     from dtpp_jax.data.sumo import ensure_default_dataset
 
     scenarios = ensure_default_dataset(cache / "sumo_default", num_scenarios=num_scenarios,
@@ -35,41 +38,59 @@ def default_dataset(cache: Path, *, num_scenarios: int, seed: int) -> Path:
     signature = {"scenarios": str(scenarios), "num_scenarios": num_scenarios, "seed": seed,
                  "files": sorted(f["sha256"] for f in stamp.get("files", []) if "sha256" in f)}
     if index_file.exists() and json.loads(index_file.read_text()).get("origin") == signature:
-        return shards_dir
-    args = make_data.parse_args(["--source", "scenarionet", "--input", str(scenarios),
+        return scenarios, shards_dir
+    args = make_data.parse_args(["--source", SOURCE, "--input", str(scenarios),
                                  "--out", str(shards_dir), "--all-vehicles", "--stride", "1.0"])
     make_data.build(args, extra={"origin": signature})
-    return shards_dir
+    return scenarios, shards_dir
 
 
-def held_out_scenarios(scenarios: Path, shards_dir: Path) -> list[Path]:
-    """The scenario files (.pkl) whose scene id the data set put in its validation split."""
+def held_out_scenarios(scenarios: Path, shards_dir: Path) -> tuple[list[Path], list[tuple]]:
+    """(the scenario files (.pkl) whose scene id the data set put in its validation split,
+    [(file, reason)] for files that could not be read). Scene ids are formed exactly as
+    train.make_data forms them (make_data.scene_identity)."""
     from dtpp_jax.data.scenarionet import load_scenario
     from dtpp_jax.data.shards import read_index, split_of
 
     fraction = read_index(shards_dir)["val_fraction"]
-    held_out = []
+    held_out, unreadable = [], []
     for file in sorted(scenarios.rglob("*.pkl")):
-        scenario = load_scenario(file)
-        dataset = str(scenario.get("metadata", {}).get("dataset", "sumo"))
-        if split_of(f"{dataset}:{scenario.get('id', file.stem)}", fraction) == "val":
+        try:
+            scenario = load_scenario(file)
+        except (ValueError, KeyError, TypeError, OSError) as err:
+            unreadable.append((str(file), f"{type(err).__name__}: {err}"))
+            continue
+        if split_of(make_data.scene_identity(scenario, file, SOURCE)[1], fraction) == "val":
             held_out.append(file)
-    return held_out
+    return held_out, unreadable
 
 
-def closed_loop_section(cfg, checkpoint: Path, scenarios: Path, shards_dir: Path,
+def closed_loop_section(cfg, checkpoint: Path | None, scenarios: Path, shards_dir: Path,
                         out_dir: Path, planners) -> tuple[dict, list[str]]:
-    """CL-NR on the held-out scenarios; returns (JSON report, markdown lines)."""
+    """CL-NR on the held-out scenarios, written to out_dir (a folder beside the report);
+    returns (JSON report, markdown lines). A failure (no held-out scenario, none usable) is
+    reported in the lines and the report's "error", never raised."""
     from train.closed_loop import closed_loop_report
 
-    files = held_out_scenarios(scenarios, shards_dir)
+    files, unreadable = held_out_scenarios(scenarios, shards_dir)
+    head = ["", "## Closed loop (CL-NR) on the held-out scenarios", ""]
+    head += [f"- unreadable, skipped: {file}: {reason}" for file, reason in unreadable]
     if not files:
-        return {"planners": {}}, ["", "No held-out scenario: closed loop not run."]
-    report = closed_loop_report(cfg, str(checkpoint) if checkpoint else None, str(scenarios),
-                                out_dir, planners=planners, files=files)
-    lines = ["", f"## Closed loop (CL-NR) on the {len(files)} held-out scenarios", "",
-             (out_dir / "closed_loop.md").read_text().split("\n\n", 2)[-1].replace(
-                 "](rollouts.png)", f"]({(out_dir / 'rollouts.png').resolve()})")]
+        return {"planners": {}, "error": "no held-out scenario"}, head + [
+            "No held-out scenario: closed loop not run."]
+    try:
+        report = closed_loop_report(cfg, str(checkpoint) if checkpoint else None,
+                                    str(scenarios), out_dir, planners=planners, files=files)
+    except ValueError as err:
+        return {"planners": {}, "error": str(err)}, head + [f"Closed loop not run: {err}"]
+    summary = next(iter(report["planners"].values()))["summary"]
+    lines = head + [f"{summary['scenes']} scenes ({len(report['skipped'])} skipped); DTPP "
+                    f"params: {report['params']}.", ""]
+    lines += [f"- skipped {item['file']}: {item['reason']}" for item in report["skipped"]]
+    # closed_loop.md is "title, counts line, table + figure"; the report sits in out_dir's
+    # parent, so the figure link gains out_dir's name.
+    table = (out_dir / "closed_loop.md").read_text().split("\n\n", 2)[-1]
+    lines.append(table.replace("](rollouts.png)", f"]({out_dir.name}/rollouts.png)"))
     return report, lines
 
 
@@ -88,7 +109,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     started = time.perf_counter()
     workdir, cache = Path(args.workdir), Path(args.cache)
-    data_dir = default_dataset(cache, num_scenarios=args.num_scenarios, seed=args.seed)
+    scenarios, data_dir = default_dataset(cache, num_scenarios=args.num_scenarios,
+                                          seed=args.seed)
     cfg = replace(configs.load(args.config),
                   **dict(item.split("=", 1) for item in args.set))
     options = RunOptions(time_limit_s=args.minutes * 60, eval_every=250,
@@ -100,12 +122,15 @@ def main(argv=None) -> None:
                               planners=("dtpp", "constant_velocity", "idm", "log_replay"))
     if not args.no_closed_loop:
         closed, lines = closed_loop_section(
-            cfg, workdir / "train", cache / "sumo_default", data_dir, workdir / "closed_loop",
+            cfg, workdir / "train", scenarios, data_dir, workdir / "closed_loop",
             ("dtpp", "constant_velocity", "idm", "pdm_closed", "log_replay"))
-        report = {"open_loop": report, "closed_loop": {
-            name: result["summary"] for name, result in closed["planners"].items()}}
         with open(workdir / "report.md", "a") as f:
             f.write("\n".join(lines) + "\n")
+    else:
+        closed = {"planners": {}, "error": "not run (--no-closed-loop)"}
+    report = {"open_loop": report, "closed_loop": {
+        "error": closed.get("error"),
+        **{name: result["summary"] for name, result in closed["planners"].items()}}}
     report["total_minutes"] = (time.perf_counter() - started) / 60
     (workdir / "quickstart.json").write_text(json.dumps(report, indent=2, default=float))
     print(f"report: {workdir / 'report.md'}")

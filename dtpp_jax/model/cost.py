@@ -132,9 +132,13 @@ def max_pooled_matmul(x, kernel, compute_dtype=jnp.float32):
     """max over axis 1 of x @ kernel: x (M, A, T, F), kernel (F, I) -> (M, T, I) float32.
 
     Custom gradient: the cotangent goes to the first maximising row (autodiff would split
-    exact ties; the only ties here are identical rows of invalid agents, whose inputs are
-    zero, so the kernel gradient is the same). Written out as two einsums, it avoids the
-    (M*A*T, I) transpose copy that XLA:CPU builds for the autodiff backward.
+    exact ties). The only ties here are the identical rows of invalid agents (relu(bias) of
+    the layer below, as their inputs are zeroed): the kernel gradient is the same, and the
+    rows' cotangents reach the same parameters through identical paths, so every parameter
+    gradient equals autodiff's. Written out as two einsums, it avoids the (M*A*T, I)
+    transpose copy that XLA:CPU builds for the autodiff backward. Being a custom_vjp,
+    reverse mode only: jax.grad / jax.hessian (reverse-over-reverse) work, jax.jvp and
+    jax.jacfwd through the cost network do not.
     """
     return _max_pooled_forward(x, kernel, compute_dtype)[0]
 

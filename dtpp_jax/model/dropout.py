@@ -33,8 +33,10 @@ def _fmix32(h):
 def keep_mask(shape: tuple[int, ...], words, rate: float):
     """Bool keep mask of `shape` (True with probability 1 - rate, up to 2**-32).
 
-    words: (2,) uint32 seed words. Element bits are a hash of the flat index (module doc).
+    words: (2,) seed words, taken as uint32 (other integer dtypes are reinterpreted modulo
+    2**32). Element bits are a hash of the flat index (module doc).
     """
+    words = jnp.asarray(words).astype(jnp.uint32)
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"dropout rate {rate} not in [0, 1)")
     size = int(np.prod(shape, dtype=np.int64))
@@ -49,10 +51,14 @@ def keep_mask(shape: tuple[int, ...], words, rate: float):
 def dropout(x, words, rate: float):
     """Inverted dropout of x (any shape and float dtype) with the hashed mask: kept entries
     are scaled by 1 / (1 - rate), dropped ones are 0. words: (2,) uint32."""
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        raise TypeError(f"dropout of a {x.dtype} array; expected a floating dtype")
     if rate == 0.0:
         return x
     keep = keep_mask(x.shape, words, rate)
-    return jnp.where(keep, x / jnp.asarray(1.0 - rate, x.dtype), jnp.zeros((), x.dtype))
+    # Scale in float32 (1 / 0.9 rounds to 1.109 in bfloat16), then back to x's dtype.
+    scaled = (x.astype(jnp.float32) * np.float32(1.0 / (1.0 - rate))).astype(x.dtype)
+    return jnp.where(keep, scaled, jnp.zeros((), x.dtype))
 
 
 class Dropout(nn.Module):

@@ -163,11 +163,17 @@ def batch_metrics(per_sample: SampleLosses) -> dict[str, jax.Array]:
     }
 
 
+def global_norm(tree) -> jax.Array:
+    """The L2 norm () over all leaves of a pytree of arrays."""
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32)))
+                        for x in jax.tree_util.tree_leaves(tree)))
+
+
 def dropout_keys(key: jax.Array, count: int) -> jax.Array:
     """`count` dropout keys of the 'rbg' PRNG derived from a (threefry) key.
 
-    Dropout draws a Bernoulli mask per activation; with threefry that random-bit generation
-    cost about half of a CPU training step, rbg makes it cheap. Deterministic in `key`.
+    Each dropout site draws two seed words from its key (dtpp_jax.model.dropout hashes the
+    mask from them); rbg keys make flax's per-site key folding cheap. Deterministic in `key`.
     """
     keys = jax.random.split(key, 2 * count)
     if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
@@ -218,7 +224,7 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation) -> Tra
                                       teacher_forcing=forcing)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
+        metrics = dict(metrics, grad_norm=global_norm(grads))
         return params, opt_state, metrics
 
     return step

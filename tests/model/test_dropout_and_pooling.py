@@ -94,3 +94,40 @@ def test_max_pooled_matmul_gradient_matches_central_differences():
         step = jnp.zeros_like(kernel).at[i, j].set(eps)
         numeric = (float(loss(kernel + step)) - float(loss(kernel - step))) / (2 * eps)
         assert grad[i, j] == pytest.approx(numeric, rel=2e-2, abs=2e-3)
+
+
+def test_masks_differ_per_sample_under_jit_and_vmap_and_keep_dtype():
+    keys = jax.random.split(jax.random.PRNGKey(5), 4)
+    x = jnp.ones((4, 5000), jnp.bfloat16)
+
+    @jax.jit
+    def run(keys, x):
+        return jax.vmap(lambda k, v: Dropout(0.1).apply({}, v, False, rngs={"dropout": k}))(
+            keys, x)
+
+    y = run(keys, x)
+    assert y.dtype == jnp.bfloat16
+    dropped = np.asarray(y == 0)
+    assert all(abs(dropped[i].mean() - 0.1) < 0.02 for i in range(4))
+    for i in range(1, 4):  # independent masks: agreement of dropped sets ~ 0.1^2 + 0.9^2
+        assert abs(np.mean(dropped[0] == dropped[i]) - 0.82) < 0.03
+    kept = np.asarray(y[~dropped].astype(jnp.float32))
+    np.testing.assert_allclose(kept, np.float32(jnp.bfloat16(1 / 0.9)), rtol=0)
+
+
+def test_signed_words_and_integer_inputs():
+    signed = keep_mask((100_000,), jnp.asarray([-3, 7], jnp.int32), 0.3)
+    assert abs(float(np.mean(signed)) - 0.7) < 0.01
+    with pytest.raises(TypeError, match="floating"):
+        dropout(jnp.ones((3,), jnp.int32), WORDS, 0.1)
+
+
+def test_max_pooled_matmul_bf16_gradient_close_to_autodiff():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(3, 5, 7, 8)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(8, 6)), jnp.float32)
+    cotangent = jnp.asarray(rng.normal(size=(3, 7, 6)), jnp.float32)
+    ours = lambda w: jnp.sum(max_pooled_matmul(x, w, jnp.bfloat16) * cotangent)  # noqa: E731
+    plain = lambda w: jnp.sum(jnp.max(x @ w, axis=1) * cotangent)  # noqa: E731
+    np.testing.assert_allclose(jax.jit(jax.grad(ours))(kernel), jax.grad(plain)(kernel),
+                               rtol=2e-2, atol=5e-2)

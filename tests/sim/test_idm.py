@@ -200,3 +200,18 @@ def test_leader_prefilter_matches_the_full_search_on_random_traffic():
     np.testing.assert_allclose(fast[1], full[1], rtol=1e-6, atol=1e-6)  # (speed: fused ulps)
     assert np.sum(np.asarray(full[0]) < CFG.no_leader_gap) > trials // 2  # leaders were found
     assert np.median(np.asarray(full[0])) > 30.0  # ... mostly far ahead
+
+
+def test_leader_prefilter_ranks_blocking_cars_by_first_contact():
+    # Twelve cars in the agent's own lane all block the strip, listed in shuffled order with
+    # the nearest (the true leader) last: keeping any 8 touching cars (e.g. the first 8 by
+    # index) would miss it; ranking by first contact along the path must not.
+    points = _straight_paths(1, num_samples=400, spacing=0.5).points[0]
+    ahead = np.array([150.0, 40.0, 120.0, 90.0, 60.0, 170.0, 80.0, 130.0, 110.0, 100.0, 160.0,
+                      25.0])
+    obstacles = jnp.asarray([[x, 0.2, 0.0, 1.0, 0.0, 4.5, 2.0] for x in ahead], jnp.float32)
+    full = _leaders(points, 2.0, obstacles, candidates=obstacles.shape[0])
+    fast = _leaders(points, 2.0, obstacles, candidates=idm.LEADER_CANDIDATES)
+    np.testing.assert_array_equal(fast, full)
+    # bumper gap to the car at x = 25 (agent front at s + half length): about 25 - 2.25 - 2 - 2.25
+    assert 15.0 < float(full[0]) < 22.0

@@ -29,7 +29,8 @@ def sumo_set(tmp_path_factory):
 
 def test_held_out_scenarios_are_the_validation_scenes(sumo_set):
     scenarios, out = sumo_set
-    held_out = quickstart.held_out_scenarios(scenarios, out)
+    held_out, unreadable = quickstart.held_out_scenarios(scenarios, out)
+    assert not unreadable
     ids = {f"{sd['metadata'].get('dataset', 'sumo')}:{sd['id']}"
            for sd in map(load_scenario, held_out)}
     val = shards.load_split(out, "val") if shards.read_index(out)["samples"]["val"] else None
@@ -39,7 +40,7 @@ def test_held_out_scenarios_are_the_validation_scenes(sumo_set):
 
 def test_closed_loop_section_reports_the_held_out_scenes(sumo_set, tmp_path):
     scenarios, out = sumo_set
-    held_out = quickstart.held_out_scenarios(scenarios, out)
+    held_out, _ = quickstart.held_out_scenarios(scenarios, out)
     if not held_out:
         pytest.skip("this seed put no scenario in the validation split")
     report, lines = quickstart.closed_loop_section(
@@ -48,4 +49,18 @@ def test_closed_loop_section_reports_the_held_out_scenes(sumo_set, tmp_path):
     assert summary["scenes"] == len(held_out)
     assert 0.0 <= summary["CL-NR"] <= 1.0
     assert any("CL-NR" in line for line in lines)
+    assert any(f"{len(held_out)} scenes (0 skipped)" in line for line in lines)
     assert (tmp_path / "rollouts.png").exists()
+
+
+def test_closed_loop_section_reports_failures_instead_of_raising(sumo_set, tmp_path):
+    scenarios, out = sumo_set
+    held_out, _ = quickstart.held_out_scenarios(scenarios, out)
+    bad = tmp_path / "scenarios"
+    bad.mkdir()
+    for file in held_out:  # the held-out files, corrupted; plus one unreadable extra file
+        (bad / file.name).write_bytes(file.read_bytes()[:100])
+    report, lines = quickstart.closed_loop_section(
+        configs.load("tiny"), None, bad, out, tmp_path / "cl", ("constant_velocity",))
+    assert report["planners"] == {} and report["error"]
+    assert any("unreadable, skipped" in line for line in lines) or not held_out
