@@ -381,11 +381,15 @@ def _unknown_widths(count: int) -> tuple[np.ndarray, np.ndarray]:
 def _resampled_widths(xy: np.ndarray, half: np.ndarray, known: np.ndarray, count: int
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Half widths (count,) and known mask (count,) at the arc-length samples of
-    sn._resample(xy, count): interpolated, known where the nearer source point is."""
+    sn._resample(xy, count): known where the nearer source point is, its width then
+    interpolated between known source points only (the default never blends in)."""
     along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     targets = np.linspace(0.0, along[-1], count)
-    return (np.interp(targets, along, half),
-            np.interp(targets, along, known.astype(np.float64)) >= 0.5)
+    known_out = np.interp(targets, along, known.astype(np.float64)) >= 0.5
+    if not known.any():
+        return np.full(count, drivable_map.DEFAULT_HALF_WIDTH_M), known_out
+    widths = np.interp(targets, along[known], half[known])
+    return np.where(known_out, widths, drivable_map.DEFAULT_HALF_WIDTH_M), known_out
 
 
 def _drivable_polygons(prep, origin: np.ndarray, driven: np.ndarray, cfg: WorldConfig

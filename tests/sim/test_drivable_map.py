@@ -120,6 +120,8 @@ def test_resampled_lane_keeps_its_widths_by_arc_length():
     np.testing.assert_allclose(half[x < -0.5], 1.5, atol=1e-6)
     np.testing.assert_allclose(half[x > 50.5], 2.5, atol=1e-6)
     np.testing.assert_array_equal(known[(x > 0.5) & (x < 49.5)], False)
+    # unknown samples hold exactly the default: known widths are not blended into them
+    np.testing.assert_allclose(half[~known & world.lanes_valid[main]], dm.DEFAULT_HALF_WIDTH_M)
 
 
 def test_nuscenes_lane_polygon_gives_the_half_width():
