@@ -10,7 +10,10 @@ def get_config() -> Config:
         model=ModelConfig(dim=128, num_heads=4, encoder_layers=2, ff_dim=512,
                           cost_weights="context", num_latent_features=5,
                           learned_collision_weight=True, axis_attention=False,
-                          interaction_dim=128),
+                          interaction_dim=128,
+                          # bf16 matmuls (f32 accumulation, f32 params and losses): the
+                          # training step is 1.4x faster on AMX CPUs (6.6 s -> 4.7 s).
+                          compute_dtype="bfloat16"),
         loss=LossConfig(stage2_weight=0.2, irl_weight=0.5, aux_weight=0.1, cost_weight_reg=0.01),
         optim=OptimConfig(learning_rate=5e-4, decay_start_epochs=0, decay_every_epochs=5,
                           epochs=30, batch_size=16),
