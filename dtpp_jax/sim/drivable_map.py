@@ -56,7 +56,8 @@ def lane_half_widths(feature: Mapping, polyline: np.ndarray, *, where: str = "la
       where: names the feature in errors.
     Returns (half, known); unknown points hold DEFAULT_HALF_WIDTH_M.
     Raises ValueError naming `where` and the key for a malformed `width`, `lane_width_m` or
-      `polygon` (wrong shape, NaN/Inf, negative).
+      `polygon` (wrong shape, NaN/Inf, negative); a polygon of fewer than 3 vertices gives no
+      width (unknown), as it encloses no area.
     """
     raw = np.asarray(feature["polyline"], np.float64)[:, :2]
     keep = _dedupe_mask(raw)
@@ -74,8 +75,8 @@ def lane_half_widths(feature: Mapping, polyline: np.ndarray, *, where: str = "la
         half = np.where(known, (width * positive).sum(axis=1) / np.maximum(positive.sum(1), 1),
                         DEFAULT_HALF_WIDTH_M)
     elif "lane_width_m" in feature:
-        value = _checked(np.reshape(feature["lane_width_m"], (1,)), f"{where}['lane_width_m']",
-                         (1,), nonnegative=True)[0]
+        value = float(_checked(feature["lane_width_m"], f"{where}['lane_width_m']", (),
+                               nonnegative=True))
         known = np.full(count, value > 0.0)
         half = np.full(count, value / 2.0 if value > 0.0 else DEFAULT_HALF_WIDTH_M)
     elif "polygon" in feature and count >= 2:

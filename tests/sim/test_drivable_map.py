@@ -306,3 +306,11 @@ def test_logged_ego_stays_on_the_drivable_area_of_the_real_scenes(shared_worlds)
     # 15 with 1.75 m strips alone.
     assert passed.mean() >= 0.9, passed
     assert passed.sum() >= constant.sum() + 5, (passed, constant)
+
+
+def test_non_scalar_sumo_lane_width_is_rejected_naming_the_key():
+    line = np.c_[np.arange(0.0, 10.0, 1.0), np.zeros(10)]
+    with pytest.raises(ValueError, match=r"lane 7\['lane_width_m'\] has shape \(2,\)"):
+        dm.lane_half_widths({"polyline": line, "lane_width_m": [3.0, 3.2]}, line, where="lane 7")
+    half, known = dm.lane_half_widths({"polyline": line, "lane_width_m": 3.2}, line)
+    assert known.all() and np.allclose(half, 1.6)
