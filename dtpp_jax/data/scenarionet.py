@@ -389,10 +389,14 @@ def _stack_lanes(sd: Mapping, lane_types: tuple[str, ...], *, ignore_speed_limit
         recorded_connectivity=recorded)
 
 
+def dedupe_mask(polyline: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points of polyline (N, >=2) kept when consecutive repeats are dropped."""
+    return np.concatenate([[True], np.linalg.norm(np.diff(polyline, axis=0), axis=1) > 1e-6])
+
+
 def _dedupe(polyline: np.ndarray) -> np.ndarray:
     """Drop consecutive repeated points (they carry no direction)."""
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(polyline, axis=0), axis=1) > 1e-6])
-    return polyline[keep]
+    return polyline[dedupe_mask(polyline)]
 
 
 def _segment_headings(polyline: np.ndarray) -> np.ndarray:

@@ -33,6 +33,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from dtpp_jax.data.scenarionet import dedupe_mask
+
 DEFAULT_HALF_WIDTH_M = 1.75
 MIN_HALF_WIDTH_M = 0.5  # known half widths are clipped to [MIN, MAX]: below is a glitch,
 MAX_HALF_WIDTH_M = 3.5  # above is a merge / bay opening, not the lane (a 7 m lane at most)
@@ -60,7 +62,7 @@ def lane_half_widths(feature: Mapping, polyline: np.ndarray, *, where: str = "la
       width (unknown), as it encloses no area.
     """
     raw = np.asarray(feature["polyline"], np.float64)[:, :2]
-    keep = _dedupe_mask(raw)
+    keep = dedupe_mask(raw)
     count = len(polyline)
     if int(keep.sum()) != count:
         raise ValueError(f"{where}: polyline has {int(keep.sum())} distinct points, the lane "
@@ -91,11 +93,6 @@ def lane_half_widths(feature: Mapping, polyline: np.ndarray, *, where: str = "la
             half = np.where(known, total / np.maximum(hits, 1), DEFAULT_HALF_WIDTH_M)
     half = np.where(known, np.clip(half, MIN_HALF_WIDTH_M, MAX_HALF_WIDTH_M), half)
     return half, known
-
-
-def _dedupe_mask(polyline: np.ndarray) -> np.ndarray:
-    """(N,) bool, the points kept when consecutive repeats are dropped (scenarionet._dedupe)."""
-    return np.concatenate([[True], np.linalg.norm(np.diff(polyline, axis=0), axis=1) > 1e-6])
 
 
 def _checked(value, where: str, shape: tuple[int | None, ...], *, nonnegative: bool = False

@@ -43,14 +43,14 @@ from flax import struct
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.eval.planners import PlannerInput
-from dtpp_jax.sim import bicycle, features, geometry, idm, scores, tracker
+from dtpp_jax.sim import bicycle, drivable_map, features, geometry, idm, scores, tracker
 from dtpp_jax.sim.agent_paths import ReactiveAgents
 from dtpp_jax.sim.metrics import STATIC, MetricMap, Rollout
 from dtpp_jax.sim.sim_config import SimConfig
 from dtpp_jax.sim.world import SimScenario
 
 METRIC_LANES = 64  # lanes handed to the metrics (nearest to the simulated ego path)
-LANE_HALF_WIDTH_M = 1.75
+LANE_HALF_WIDTH_M = drivable_map.DEFAULT_HALF_WIDTH_M
 LOG_OBSTACLES = 16  # log-replayed objects an IDM agent may follow (nearest to the ego)
 PLAN_EVERY = 10  # store the whole plan every this many steps
 ACCEL_WINDOW_STEPS = 5  # initial acceleration: mean over the last 0.5 s of the log
