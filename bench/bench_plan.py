@@ -19,11 +19,10 @@ import functools
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import configs
-from bench.common import compiler_options, emit, machine, matmul_peak, time_call
+from bench.common import compiler_options, config_sweep, emit, result_header, time_call
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.planner.branches import first_stage_branches
@@ -167,23 +166,19 @@ def main(argv=None) -> None:
                         help="also compare bf16 with f32 plans on a few scenes")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
-    result = {"machine": machine(), "matmul_peak": [matmul_peak(jnp.float32),
-                                                    matmul_peak(jnp.bfloat16)], "runs": []}
-    for name in args.configs.split(","):
-        for dtype in args.dtypes.split(","):
-            for xla in args.xla.split(","):
-                cfg = replace(configs.load(name), **{"model.compute_dtype": dtype})
-                params = model.init_params(jax.random.PRNGKey(0), cfg)
-                scene = bench_scene(cfg)
-                run = {"config": name, "compute_dtype": dtype, "xla": xla,
-                       "params": model.count_params(params),
-                       "latency_batch1": stage_timings(cfg, params, scene, args.repeats, xla),
-                       "throughput": [throughput(cfg, params, scene, int(b),
-                                                 max(args.repeats // 2, 3), xla)
-                                      for b in args.batches.split(",") if b]}
-                result["runs"].append(run)
-                print(f"{name}/{dtype}/{xla}: total "
-                      f"{run['latency_batch1']['total']['median_ms']:.1f} ms", flush=True)
+    result = result_header()
+    for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
+        params = model.init_params(jax.random.PRNGKey(0), cfg)
+        scene = bench_scene(cfg)
+        run = {"config": name, "compute_dtype": dtype, "xla": xla,
+               "params": model.count_params(params),
+               "latency_batch1": stage_timings(cfg, params, scene, args.repeats, xla),
+               "throughput": [throughput(cfg, params, scene, int(b),
+                                         max(args.repeats // 2, 3), xla)
+                              for b in args.batches.split(",") if b]}
+        result["runs"].append(run)
+        print(f"{name}/{dtype}/{xla}: total "
+              f"{run['latency_batch1']['total']['median_ms']:.1f} ms", flush=True)
     if args.agreement:
         result["bf16_agreement"] = [dtype_agreement(name, xla=args.xla.split(",")[0])
                                     for name in args.configs.split(",")]

@@ -23,10 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import configs
-from bench.common import compiler_options, emit, machine, matmul_peak, time_call
+from bench.common import compiler_options, config_sweep, emit, result_header, time_call
 from dtpp_jax import model
-from dtpp_jax.config import replace
 from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
@@ -101,17 +99,13 @@ def main(argv=None) -> None:
                         help="comma list of bench.common.COMPILER_OPTIONS presets")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
-    result = {"machine": machine(), "matmul_peak": [matmul_peak(jnp.float32),
-                                                    matmul_peak(jnp.bfloat16)], "runs": []}
-    for name in args.configs.split(","):
-        for dtype in args.dtypes.split(","):
-            for xla in args.xla.split(","):
-                cfg = replace(configs.load(name), **{"model.compute_dtype": dtype})
-                run = {"config": name, "compute_dtype": dtype,
-                       **step_timing(cfg, args.batch, args.repeats, xla)}
-                result["runs"].append(run)
-                print(f"{name}/{dtype}/{xla}: train step {run['median_ms']:.0f} ms "
-                      f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
+    result = result_header()
+    for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
+        run = {"config": name, "compute_dtype": dtype,
+               **step_timing(cfg, args.batch, args.repeats, xla)}
+        result["runs"].append(run)
+        print(f"{name}/{dtype}/{xla}: train step {run['median_ms']:.0f} ms "
+              f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
     emit(result, args.out)
 
 

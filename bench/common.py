@@ -79,6 +79,26 @@ def matmul_peak(dtype=jnp.float32, *, shape=(2048, 2048, 2048), repeats: int = 5
             "gflops": 2 * m * k * n / (timing["median_ms"] * 1e-3) / 1e9, **timing}
 
 
+def result_header() -> dict:
+    """The start of a benchmark's JSON: the machine, its f32/bf16 matmul peak measured now,
+    and an empty "runs" list."""
+    return {"machine": machine(), "matmul_peak": [matmul_peak(jnp.float32),
+                                                  matmul_peak(jnp.bfloat16)], "runs": []}
+
+
+def config_sweep(config_names: str, dtypes: str, xla_presets: str):
+    """Yield (config name, compute dtype, XLA preset, Config) over the comma-separated lists,
+    the Config loaded from configs/ with model.compute_dtype set."""
+    import configs
+    from dtpp_jax.config import replace
+
+    for name in config_names.split(","):
+        for dtype in dtypes.split(","):
+            for xla in xla_presets.split(","):
+                yield name, dtype, xla, replace(configs.load(name),
+                                                **{"model.compute_dtype": dtype})
+
+
 def emit(result: dict, path: str | None = None) -> None:
     """Print the JSON result (and write it to `path` when given)."""
     text = json.dumps(result, indent=2, default=float)
