@@ -23,6 +23,7 @@ from pathlib import Path
 import configs
 from bench.common import emit, machine
 from train import closed_loop
+from train.allocator import use_tcmalloc
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -91,4 +92,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

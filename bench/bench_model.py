@@ -24,6 +24,7 @@ import configs
 from dtpp_jax import config as config_lib
 from dtpp_jax import model
 from dtpp_jax.scene import Scene
+from train.allocator import use_tcmalloc
 
 
 def synthetic_scene(cfg: config_lib.Config, seed: int = 0) -> Scene:
@@ -96,4 +97,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

@@ -30,6 +30,7 @@ from dtpp_jax.planner.plan import initial_state, plan
 from dtpp_jax.planner.selection import masked_top_k
 from dtpp_jax.planner.tree import second_stage_branches
 from dtpp_jax.scene import stack
+from train.allocator import use_tcmalloc
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -186,4 +187,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

@@ -28,6 +28,7 @@ from dtpp_jax import model
 from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
+from train.allocator import use_tcmalloc
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -110,4 +111,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

@@ -13,6 +13,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from train.allocator import loaded_allocator
+
 
 # XLA:CPU (jax 0.10) hands dots to YNNPACK and by default also pulls neighbouring
 # elementwise ops and reductions (LayerNorm, max-pools, GELU tails) into those fusions; the
@@ -65,7 +67,8 @@ def machine() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
             "python": sys.version.split()[0], "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()], "loadavg": load}
+            "devices": [str(d) for d in jax.devices()], "loadavg": load,
+            "allocator": loaded_allocator()}
 
 
 def matmul_peak(dtype=jnp.float32, *, shape=(2048, 2048, 2048), repeats: int = 5) -> dict:

@@ -31,6 +31,7 @@ from dtpp_jax.eval.planners import PLANNERS, make_planner
 from dtpp_jax.sim import agent_paths, rollout, world as world_lib
 from dtpp_jax.sim.metrics import METRICS
 from dtpp_jax.sim.sim_config import SimConfig
+from train.allocator import use_tcmalloc
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 MIN_FUTURE_STEPS = 30  # 3 s of log after t0, at least
@@ -264,4 +265,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

@@ -27,6 +27,7 @@ from dtpp_jax.eval.planners import PLANNERS, make_planner
 from dtpp_jax.training.optim import make_optimizer
 from train import checkpoint
 from train.train import abstract_state
+from train.allocator import use_tcmalloc
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 
@@ -164,4 +165,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

@@ -21,6 +21,7 @@ import configs
 from dtpp_jax.config import replace
 from train import make_data
 from train.train import RunOptions, train
+from train.allocator import use_tcmalloc
 
 SOURCE = "scenarionet"  # the make_data source the default set is converted with
 
@@ -137,4 +138,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

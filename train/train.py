@@ -34,6 +34,7 @@ from dtpp_jax.data import shards
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_eval_step, make_train_step
 from train import checkpoint
+from train.allocator import use_tcmalloc
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -300,4 +301,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_tcmalloc()
     main()

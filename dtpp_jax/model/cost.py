@@ -137,8 +137,8 @@ def max_pooled_matmul(x, kernel, compute_dtype=jnp.float32):
     rows' cotangents reach the same parameters through identical paths, so every parameter
     gradient equals autodiff's. Written out as two einsums, it avoids the (M*A*T, I)
     transpose copy that XLA:CPU builds for the autodiff backward. Being a custom_vjp,
-    reverse mode only: jax.grad / jax.hessian (reverse-over-reverse) work, jax.jvp and
-    jax.jacfwd through the cost network do not.
+    reverse mode only: jax.grad, jax.jacrev and reverse-over-reverse work; forward mode
+    (jax.jvp, jax.jacfwd, jax.hessian = jacfwd of jacrev) through the cost network does not.
     """
     return _max_pooled_forward(x, kernel, compute_dtype)[0]
 
