@@ -2,8 +2,8 @@
 
 c' = f*c + i*g, h' = o*tanh(c'); sigmoid on i, f, o and tanh on g. Zero initial state;
 the encoding is the top layer's output at the last step. Several independent stacks
-(the ego LSTM and the shared agent LSTM) advance in one scan, and every layer advances in
-the same step, so the sequential depth is the history length, not layers x stacks x steps.
+(the ego LSTM and the shared agent LSTM) advance in one scan, and the layers advance as a
+wavefront, so the sequential depth is history length + layers - 1, not layers x steps.
 """
 from __future__ import annotations
 
@@ -49,34 +49,46 @@ def _cell(gates, c):
 
 
 def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
-              compute_dtype: str = "float32") -> list[jax.Array]:
+              compute_dtype: str = "float32", unroll: int | bool = True) -> list[jax.Array]:
     """Run several LSTM stacks over their sequences in one scan.
 
     stacks[s]: the layer tuples from LSTMWeights; inputs[s]: (B_s, T, F_s) float32, the same
     T for all. Returns [(B_s, H) top-layer output at the last step for each stack].
+    A wavefront: in iteration i layer k advances its time step i - k, reading layer k-1's
+    output of iteration i - 1, so the layers (and stacks) of one iteration are independent
+    and the loop has T + layers - 1 iterations; the arithmetic per cell is the plain
+    LSTM's. unroll: lax.scan's unroll (True = fully unrolled: the history is short, and the
+    unrolled loop measured 11 % (f32) / 18 % (bf16) faster at the reference size).
     """
     cdt = dtype_of(compute_dtype)
+    steps = inputs[0].shape[1]
+    depth = max(len(layers) for layers in stacks)
     # Layer 0's input projection does not depend on the recurrence: one matmul for all steps.
     projected = [jnp.swapaxes(add_last(matmul(x, layers[0][0], cdt), layers[0][2]), 0, 1)
                  for layers, x in zip(stacks, inputs)]  # (T, B_s, 4H)
+    projected = [jnp.concatenate([p, jnp.zeros((depth - 1,) + p.shape[1:], p.dtype)])
+                 for p in projected]  # layer 0 idles in the last depth - 1 iterations
 
     def step(state, xs):
+        iteration, x_projs = xs
         new_state = []
-        for layers, x_proj, layer_states in zip(stacks, xs, state):
-            below, new_layers = None, []
+        for layers, x_proj, layer_states in zip(stacks, x_projs, state):
+            new_layers = []
             for k, ((w_ih, w_hh, b_ih, b_hh), (h, c)) in enumerate(zip(layers, layer_states)):
                 if k == 0:
                     gates = x_proj + add_last(matmul(h, w_hh, cdt), b_hh)
                 else:
+                    below = layer_states[k - 1][0]  # layer k-1 at this layer's time step
                     gates = add_last(matmul(below, w_ih, cdt), b_ih) + add_last(
                         matmul(h, w_hh, cdt), b_hh)
-                h, c = _cell(gates, c)
-                new_layers.append((h, c))
-                below = h
+                new_h, new_c = _cell(gates, c)
+                active = (iteration >= k) & (iteration < steps + k)
+                new_layers.append((jnp.where(active, new_h, h), jnp.where(active, new_c, c)))
             new_state.append(tuple(new_layers))
         return tuple(new_state), None
 
     init = tuple(tuple((jnp.zeros((x.shape[0], layers[0][1].shape[0]), jnp.float32),) * 2
                        for _ in layers) for layers, x in zip(stacks, inputs))
-    final, _ = jax.lax.scan(step, init, tuple(projected))
+    final, _ = jax.lax.scan(step, init, (jnp.arange(steps + depth - 1), tuple(projected)),
+                            unroll=unroll)
     return [layer_states[-1][0] for layer_states in final]
