@@ -1,7 +1,8 @@
 """Training-step benchmark: wall time of one jitted make_train_step call at batch B.
 
     python -m bench.bench_train [--configs reference,cpu] [--dtypes float32,bfloat16]
-                                [--batch 16] [--xla default,individual_dot] [--out FILE]
+                                [--batch 16] [--xla default,individual_dot]
+                                [--set model.attention_dropout=false] [--out FILE]
 
 The batch is the shared nuPlan samples repeated to B when present (../shared/data/
 nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
@@ -25,6 +26,7 @@ import numpy as np
 
 from bench.common import compiler_options, config_sweep, emit, result_header, time_call
 from dtpp_jax import model
+from dtpp_jax.config import replace
 from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
@@ -98,11 +100,18 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--xla", default="default",
                         help="comma list of bench.common.COMPILER_OPTIONS presets")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override for every run, e.g. --set "
+                             "model.attention_dropout=false (repeatable)")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
+    overrides = dict(item.split("=", 1) for item in args.set if "=" in item)
+    if len(overrides) != len(args.set):
+        raise SystemExit(f"--set {args.set}: expected KEY=VALUE items")
     result = result_header()
     for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
-        run = {"config": name, "compute_dtype": dtype,
+        cfg = replace(cfg, **overrides)
+        run = {"config": name, "compute_dtype": dtype, "overrides": overrides,
                **step_timing(cfg, args.batch, args.repeats, xla)}
         result["runs"].append(run)
         print(f"{name}/{dtype}/{xla}: train step {run['median_ms']:.0f} ms "

@@ -1,6 +1,5 @@
 """Shared tiny-config training setup: one compile per test session where possible."""
 import jax
-import numpy as np
 import pytest
 
 import configs
