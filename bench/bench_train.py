@@ -31,6 +31,7 @@ from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
 from train.allocator import use_tcmalloc
+from train.train import parse_overrides
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -105,9 +106,7 @@ def main(argv=None) -> None:
                              "model.attention_dropout=false (repeatable)")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
-    overrides = dict(item.split("=", 1) for item in args.set if "=" in item)
-    if len(overrides) != len(args.set):
-        raise SystemExit(f"--set {args.set}: expected KEY=VALUE items")
+    overrides = parse_overrides(args.set)
     result = result_header()
     for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
         cfg = replace(cfg, **overrides)

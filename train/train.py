@@ -277,15 +277,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def config_from_args(args: argparse.Namespace) -> Config:
-    cfg = configs.load(args.config)
+def parse_overrides(items) -> dict[str, str]:
+    """--set KEY=VALUE items -> {KEY: VALUE} (values parsed later by config.replace);
+    SystemExit naming an item without '='."""
     overrides = {}
-    for item in args.set:
+    for item in items:
         if "=" not in item:
             raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
         key, value = item.split("=", 1)
         overrides[key] = value
-    return replace(cfg, **overrides)
+    return overrides
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    return replace(configs.load(args.config), **parse_overrides(args.set))
 
 
 def main(argv=None) -> None:

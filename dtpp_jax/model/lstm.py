@@ -49,7 +49,7 @@ def _cell(gates, c):
 
 
 def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
-              compute_dtype: str = "float32", unroll: int | bool = 1) -> list[jax.Array]:
+              compute_dtype: str = "float32") -> list[jax.Array]:
     """Run several LSTM stacks over their sequences in one scan.
 
     stacks[s]: the layer tuples from LSTMWeights; inputs[s]: (B_s, T, F_s) float32, the same
@@ -57,9 +57,8 @@ def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
     A wavefront: in iteration i layer k advances its time step i - k, reading layer k-1's
     output of iteration i - 1, so the layers (and stacks) of one iteration are independent
     and the loop has T + layers - 1 iterations; the arithmetic per cell is the plain
-    LSTM's. unroll: lax.scan's unroll. 1 by default: fully unrolled, the reference-size
-    encoder was no faster than the rolled wavefront in an A/B, and the tiny config's train
-    step took 69 s to compile instead of 28 s.
+    LSTM's. (Unrolling the scan fully was no faster at the reference size and took the
+    tiny config's train step from 28 s to 69 s of compilation.)
     """
     cdt = dtype_of(compute_dtype)
     steps = inputs[0].shape[1]
@@ -90,6 +89,5 @@ def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
 
     init = tuple(tuple((jnp.zeros((x.shape[0], layers[0][1].shape[0]), jnp.float32),) * 2
                        for _ in layers) for layers, x in zip(stacks, inputs))
-    final, _ = jax.lax.scan(step, init, (jnp.arange(steps + depth - 1), tuple(projected)),
-                            unroll=unroll)
+    final, _ = jax.lax.scan(step, init, (jnp.arange(steps + depth - 1), tuple(projected)))
     return [layer_states[-1][0] for layer_states in final]

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-
 from dtpp_jax.data.sumo.binaries import SumoUnavailableError, binary, tool_environment
 
 STEP_S = 0.1
