@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from train.allocator import SWITCH, find_tcmalloc, loaded_allocator, reexec_plan
+from train.allocator import _REEXECUTED, SWITCH, find_tcmalloc, loaded_allocator, reexec_plan
 
 ROOT = Path(__file__).resolve().parents[2]
 LIB = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
@@ -70,7 +70,8 @@ CHILD = ("from train.allocator import use_tcmalloc, loaded_allocator; use_tcmall
                            "libtcmalloc-minimal4)")
 @pytest.mark.parametrize("switch, expected", [("tcmalloc", "tcmalloc"), ("system", "system")])
 def test_the_command_runs_with_the_chosen_allocator(switch, expected):
-    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD",)}
+    # a fresh command: not already preloaded, not itself a re-executed child
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", _REEXECUTED)}
     env[SWITCH] = switch
     out = subprocess.run([sys.executable, "-c", CHILD], cwd=ROOT, env=env, check=True,
                          capture_output=True, text=True, timeout=60)
