@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
+from dtpp_jax.model.dense_grad import weight_gradient
 from dtpp_jax.model.layers import MLP, add_last, dtype_of, einsum, matmul, torch_uniform
 
 EGO_FEATURE_NAMES = ("speed", "acceleration", "jerk", "lateral_acceleration")
@@ -152,7 +153,7 @@ def _max_pooled_bwd(compute_dtype, residuals, g):
     x, kernel, winner = residuals
     rows = jax.lax.broadcasted_iota(jnp.int32, (1, x.shape[1], 1, 1), 1)
     spread = jnp.where(rows == winner[:, None], g[:, None], 0.0)  # (M, A, T, I)
-    grad_kernel = einsum("matf,mati->fi", x, spread, compute_dtype)
+    grad_kernel = weight_gradient(x.astype(compute_dtype), spread.astype(compute_dtype), kernel)
     grad_x = einsum("mati,fi->matf", spread, kernel, compute_dtype)
     return grad_x.astype(x.dtype), grad_kernel.astype(kernel.dtype)
 

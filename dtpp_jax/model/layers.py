@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
+from dtpp_jax.model.dense_grad import dense
 from dtpp_jax.model.dropout import Dropout
 
 LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
@@ -26,11 +27,11 @@ def dtype_of(name: str):
 
 
 def matmul(x, w, compute_dtype=jnp.float32):
-    """x (..., K) @ w (K, N) -> (..., N) float32, operands cast to `compute_dtype`."""
-    if compute_dtype == jnp.float32:
-        return jnp.matmul(x, w)
-    return jnp.matmul(x.astype(compute_dtype), w.astype(compute_dtype),
-                      preferred_element_type=jnp.float32)
+    """x (..., K) @ w (K, N) -> (..., N) float32, operands cast to `compute_dtype`.
+
+    `w` is a weight (shared across a vmapped batch); the backward pass is dense_grad's
+    (reverse mode only)."""
+    return dense(x, w, compute_dtype)
 
 
 def einsum(spec: str, a, b, compute_dtype=jnp.float32):

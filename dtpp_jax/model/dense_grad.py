@@ -1,0 +1,112 @@
+"""x @ W with a hand-written reverse rule, for the training step's speed on XLA:CPU.
+
+Autodiff of a matmul vmapped over the batch is slow on XLA:CPU: the weight gradient is one
+dot contracting the (batch, rows) axes of two transposed copies, run outside the fast
+matmul library, and in bfloat16 mode every backward dot is float32 (the cotangent of a
+float32 output is float32). The rule here computes
+  dx = g @ W^T and dW = x^T @ g
+with both operands in the compute dtype and float32 accumulation, as the forward does.
+
+Under `jax.vmap` a custom VJP's backward is vmapped too, which would turn dW into one small
+dot per sample plus a sum. `weight_gradient` has its own batching rule: when the weight is
+shared across the vmapped axis it folds that axis into the contraction (one long dot, no
+per-sample copies); when the weight itself is batched (e.g. vmapped over parameters) it
+returns one gradient per element. Nested vmaps fold level by level.
+
+Reverse mode only (jax.grad, jax.vjp, jax.jacrev, and jax.grad of a gradient); forward mode
+(jax.jvp, jax.jacfwd, jax.hessian) through these matmuls is not supported, as for any
+jax.custom_vjp.
+Measured on the 2-core CPU, gradient of a vmapped FFN (16 x 2400 rows, 256 -> 1024 -> 256):
+float32 2.54 -> 1.04 s, bfloat16 2.44 -> 0.72 s against autodiff.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import custom_batching
+
+
+def _folded(x):
+    """(..., F) -> (rows, F): every leading axis becomes a row."""
+    return jnp.reshape(x, (-1, x.shape[-1]))
+
+
+@jax.custom_vjp
+def weight_gradient(x, g, weight):
+    """sum over all leading axes of x^T g: x (..., K), g (..., N) -> (K, N) float32.
+
+    `weight` (K, N) is read only for its batching: a vmap axis that the weight does not
+    have is summed over (folded into the contraction); one it has is kept. Differentiable
+    in reverse mode (so jax.grad of a gradient works through `dense`).
+    """
+    return _folded_weight_gradient(x, g, weight)
+
+
+@custom_batching.custom_vmap
+def _folded_weight_gradient(x, g, weight):
+    del weight
+    return jnp.matmul(_folded(x).T, _folded(g), preferred_element_type=jnp.float32)
+
+
+@_folded_weight_gradient.def_vmap
+def _weight_gradient_vmap(axis_size, in_batched, x, g, weight):
+    x_batched, g_batched, weight_batched = in_batched
+    x = x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+    g = g if g_batched else jnp.broadcast_to(g, (axis_size,) + g.shape)
+    if weight_batched:  # one gradient per element of the axis
+        per_element = jnp.einsum("brk,brn->bkn", jnp.reshape(x, (axis_size, -1, x.shape[-1])),
+                                 jnp.reshape(g, (axis_size, -1, g.shape[-1])),
+                                 preferred_element_type=jnp.float32)
+        return per_element, True
+    # A shared weight: the axis is just more rows. Calling the function again lets an
+    # enclosing vmap fold its own axis the same way.
+    return _folded_weight_gradient(x, g, weight), False
+
+
+def _weight_gradient_fwd(x, g, weight):
+    return _folded_weight_gradient(x, g, weight), (x, g, weight)
+
+
+def _weight_gradient_bwd(residuals, cotangent):
+    # d(x^T g) = dx^T g + x^T dg: the cotangent (K, N) maps back row by row.
+    x, g, weight = residuals
+    c = cotangent.astype(x.dtype)
+    grad_x = jnp.matmul(g, c.T, preferred_element_type=jnp.float32).astype(x.dtype)
+    grad_g = jnp.matmul(x, c, preferred_element_type=jnp.float32).astype(g.dtype)
+    return grad_x, grad_g, jnp.zeros_like(weight)
+
+
+weight_gradient.defvjp(_weight_gradient_fwd, _weight_gradient_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def dense(x, weight, compute_dtype=jnp.float32):
+    """x (..., K) @ weight (K, N) -> (..., N) float32, operands cast to `compute_dtype`
+    (float32 or bfloat16), float32 accumulation. Gradients: see the module docstring."""
+    return _forward(x, weight, compute_dtype)[0]
+
+
+def _forward(x, weight, compute_dtype):
+    xc, wc = x.astype(compute_dtype), weight.astype(compute_dtype)
+    return jnp.matmul(xc, wc, preferred_element_type=jnp.float32), (xc, wc)
+
+
+def _dense_fwd(x, weight, compute_dtype):
+    out, (xc, wc) = _forward(x, weight, compute_dtype)
+    # Empty arrays carry the input dtypes (residuals must be arrays).
+    return out, (xc, wc, jnp.zeros((0,), x.dtype), jnp.zeros((0,), weight.dtype))
+
+
+def _dense_bwd(compute_dtype, residuals, g):
+    xc, wc, x_dtype, weight_dtype = residuals
+    gc = g.astype(compute_dtype)
+    grad_x = jnp.matmul(gc, wc.T, preferred_element_type=jnp.float32)
+    grad_w = weight_gradient(xc, gc, wc)
+    return grad_x.astype(x_dtype.dtype), grad_w.astype(weight_dtype.dtype)
+
+
+dense.defvjp(_dense_fwd, _dense_bwd)
+
+__all__ = ["dense", "weight_gradient"]

@@ -1,0 +1,150 @@
+"""dense_grad.dense: its hand-written backward equals autodiff of a plain matmul under every
+batching a model meets (shared weight, per-element weight, nested vmap, lax.scan), and the
+weight gradient of a shared weight is one folded contraction, not one dot per sample."""
+from __future__ import annotations
+
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dtpp_jax.model.dense_grad import dense, weight_gradient
+
+
+def _data(seed=0, batch=(3,), rows=5, k=4, n=6):
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=batch + (rows, k)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, n)), jnp.float32)
+    target = jnp.asarray(rng.normal(size=batch + (rows, n)), jnp.float32)
+    return x, w, target
+
+
+def _loss(mm, x, w, target):
+    # tanh makes the cotangent depend on the output, so a wrong backward shows.
+    return jnp.sum(jnp.tanh(mm(x, w)) * target)
+
+
+def _assert_grads_match(fn_dense, fn_plain, *args):
+    got = jax.grad(fn_dense, argnums=(0, 1))(*args)
+    want = jax.grad(fn_plain, argnums=(0, 1))(*args)
+    for g, e in zip(got, want):
+        assert g.shape == e.shape and g.dtype == e.dtype
+        np.testing.assert_allclose(np.asarray(g), np.asarray(e), rtol=1e-5, atol=1e-5)
+
+
+def test_forward_equals_matmul():
+    x, w, _ = _data()
+    np.testing.assert_allclose(np.asarray(dense(x, w)), np.asarray(x @ w), rtol=1e-6, atol=1e-6)
+
+
+def test_shared_weight_under_vmap():
+    x, w, target = _data()
+
+    def batched(mm):
+        return lambda x, w: jnp.sum(jax.vmap(lambda xi, ti: _loss(mm, xi, w, ti))(x, target))
+
+    _assert_grads_match(batched(dense), batched(jnp.matmul), x, w)
+
+
+def test_per_element_weight_under_vmap():
+    """vmap over the weights too (an ensemble): each element keeps its own gradient."""
+    x, w, target = _data()
+    ws = jnp.stack([w, 2.0 * w, -w])
+
+    def batched(mm):
+        return lambda x, ws: jnp.sum(jax.vmap(lambda xi, wi, ti: _loss(mm, xi, wi, ti))(
+            x, ws, target))
+
+    _assert_grads_match(batched(dense), batched(jnp.matmul), x, ws)
+
+
+def test_nested_vmap_and_leading_axes():
+    x, w, target = _data(batch=(2, 3))
+
+    def batched(mm):
+        inner = jax.vmap(lambda xi, ti, w: _loss(mm, xi, w, ti), in_axes=(0, 0, None))
+        outer = jax.vmap(inner, in_axes=(0, 0, None))
+        return lambda x, w: jnp.sum(outer(x, target, w))
+
+    _assert_grads_match(batched(dense), batched(jnp.matmul), x, w)
+    # Unbatched, with several leading axes folded into rows.
+    _assert_grads_match(lambda x, w: _loss(dense, x, w, target),
+                        lambda x, w: _loss(jnp.matmul, x, w, target), x, w)
+
+
+def test_inside_scan_under_vmap():
+    """The LSTM's use: the same weight applied at every step of a scan, vmapped."""
+    x, w, _ = _data(k=4, n=4)
+
+    def batched(mm):
+        def one(xi, w):
+            def body(h, row):
+                h = jnp.tanh(mm(h[None], w)[0] + row)
+                return h, None
+            return jnp.sum(jax.lax.scan(body, jnp.zeros((4,)), xi)[0])
+        return lambda x, w: jnp.sum(jax.vmap(one, in_axes=(0, None))(x, w))
+
+    _assert_grads_match(batched(dense), batched(jnp.matmul), x, w)
+
+
+def test_bfloat16_gradient_close_to_float32():
+    x, w, target = _data(rows=64, k=32, n=48)
+
+    def loss(cdt):
+        return lambda x, w: jnp.sum(jax.vmap(lambda xi, ti: _loss(
+            lambda a, b: dense(a, b, cdt), xi, w, ti))(x, target))
+
+    got = jax.grad(loss(jnp.bfloat16), argnums=(0, 1))(x, w)
+    want = jax.grad(loss(jnp.float32), argnums=(0, 1))(x, w)
+    for g, e in zip(got, want):
+        assert g.dtype == jnp.float32
+        scale = float(jnp.max(jnp.abs(e)))
+        assert float(jnp.max(jnp.abs(g - e))) < 0.03 * scale
+
+
+def _dot_output_shapes(jaxpr):
+    shapes = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            shapes.append(tuple(eqn.outvars[0].aval.shape))
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            shapes.extend(_dot_output_shapes(sub))
+    return shapes
+
+
+@pytest.mark.parametrize("cdt", [jnp.float32, jnp.bfloat16])
+def test_shared_weight_gradient_is_one_folded_dot(cdt):
+    """No per-sample (B, K, N) weight gradient is built for a weight shared over vmap."""
+    x, w, target = _data(batch=(7,))
+    loss = lambda x, w: jnp.sum(jax.vmap(lambda xi, ti: _loss(  # noqa: E731
+        lambda a, b: dense(a, b, cdt), xi, w, ti))(x, target))
+    shapes = _dot_output_shapes(jax.make_jaxpr(jax.grad(loss, argnums=1))(x, w).jaxpr)
+    assert (4, 6) in shapes, shapes
+    assert not any(len(s) == 3 and s[0] == 7 and s[1:] == (4, 6) for s in shapes), shapes
+
+
+def test_weight_gradient_sums_leading_axes():
+    x, w, _ = _data(batch=(2, 3))
+    g = jnp.ones(x.shape[:-1] + (6,))
+    np.testing.assert_allclose(np.asarray(weight_gradient(x, g, w)),
+                               np.asarray(jnp.einsum("abrk,abrn->kn", x, g)), rtol=1e-5)
+
+
+def test_forward_mode_is_refused():
+    """A custom VJP: jvp through it raises instead of returning a wrong tangent."""
+    x, w, _ = _data()
+    with pytest.raises(TypeError):
+        jax.jvp(lambda w: dense(x, w), (w,), (jnp.ones_like(w),))
+
+
+def test_gradient_of_a_gradient():
+    """Reverse over reverse (e.g. a penalty on the gradient norm) equals autodiff's."""
+    x, w, target = _data()
+
+    def grad_norm(mm):
+        inner = lambda w: jnp.sum(jax.vmap(lambda xi, ti: _loss(mm, xi, w, ti))(x, target))  # noqa: E731
+        return lambda w: jnp.sum(jnp.square(jax.grad(inner)(w)))
+
+    got, want = jax.grad(grad_norm(dense))(w), jax.grad(grad_norm(jnp.matmul))(w)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)
