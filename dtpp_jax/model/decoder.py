@@ -6,7 +6,8 @@ For each predicted agent (shared weights) and each branch m, time token t:
   block 1 attends to the scene tokens, block 2 to the branch's own ego time tokens <= t
   (an n x n causal problem vmapped over branches; no (M*n) x (M*n) mask is ever built);
   [block 1, block 2] -> MLP -> 10 steps x (x, y, heading) offsets + the agent's present pose.
-Only T / 10 time tokens exist (stage 1 computes 3, not 8). Optional multi-axis
+Only T / 10 time tokens exist (stage 1 computes 3, not 8); block 2's output at token 0 is
+agent-independent without dropout and is then computed once per branch. Optional multi-axis
 self-attention (paper) mixes block 2's output over agents and then over branches.
 """
 from __future__ import annotations
@@ -89,19 +90,19 @@ def factorised_scene_attention(q_agent, q_tree, keys, values, *, scene_valid, br
     return jnp.where(branch_valid[None, :, None, None, None], mixed, uniform)
 
 
-def branch_causal_probs(q_agent, q_tree, keys, valid, *, mask_value, compute_dtype=jnp.float32):
+def branch_causal_probs(q_agent, q_tree, keys, valid, *, mask_value, compute_dtype=jnp.float32,
+                        first_step: int = 0):
     """Causal attention weights within ONE branch (vmap over branches).
 
-    q_agent (A, H, dh), q_tree (n, H, dh), keys (n, H, dh), valid () bool.
-    Query time t attends to key times <= t when the branch is valid (else uniform).
-    Returns (A, n, H, n) float32.
+    q_agent (A, H, dh), q_tree (n_q, H, dh) for query times first_step .. first_step+n_q-1,
+    keys (n, H, dh), valid () bool. Query time t attends to key times <= t when the branch
+    is valid (else uniform). Returns (A, n_q, H, n) float32.
     """
-    steps = q_tree.shape[0]
     agent_logits = einsum("ahd,jhd->ahj", q_agent, keys, compute_dtype)
     tree_logits = einsum("thd,jhd->thj", q_tree, keys, compute_dtype)
     logits = agent_logits[:, None] + tree_logits[None]
-    causal = jnp.tril(jnp.ones((steps, steps), bool))[None, :, None, :] & valid
-    return masked_softmax(logits, causal, mask_value)
+    causal = jnp.tri(q_tree.shape[0], keys.shape[0], first_step, dtype=bool)
+    return masked_softmax(logits, causal[None, :, None, :] & valid, mask_value)
 
 
 class AxisAttention(nn.Module):
@@ -172,17 +173,34 @@ class Decoder(nn.Module):
                                           compute_dtype=cdt)
             return scene_attention_mix(dropout(probs), v, cdt)
 
-        per_branch = jax.vmap(lambda qa, qt, k, ok: branch_causal_probs(
-            qa, qt, k, ok, mask_value=c.mask_value, compute_dtype=cdt), in_axes=(None, 0, 0, 0))
+        def attend_ego_from(first_step):
+            per_branch = jax.vmap(lambda qa, qt, k, ok: branch_causal_probs(
+                qa, qt, k, ok, mask_value=c.mask_value, compute_dtype=cdt,
+                first_step=first_step), in_axes=(None, 0, 0, 0))
 
-        def attend_ego(qa, qt, k, v, dropout, deterministic):
-            probs = per_branch(qa, qt, k, branch_valid)  # (M, A, n, H, n)
-            probs = dropout(probs) if c.attention_dropout else probs
-            return einsum("mathj,mjhd->amthd", probs, v, cdt)
+            def attend_ego(qa, qt, k, v, dropout, deterministic):
+                probs = per_branch(qa, qt, k, branch_valid)  # (M, A, n_q, H, n)
+                probs = dropout(probs) if c.attention_dropout else probs
+                return einsum("mathj,mjhd->amthd", probs, v, cdt)
+
+            return attend_ego
 
         scene_out = block("scene_block")(agent_tokens, tree, scene_tokens, attend_scene,
                                          deterministic)
-        ego_out = block("ego_block")(agent_tokens, tree, time_tokens, attend_ego, deterministic)
+        ego_block = block("ego_block")
+        if tokens > 1 and deterministic:
+            # Time token 0 attends to its branch's token 0 alone (weight exactly 1; uniform
+            # over the branch's tokens if the branch is invalid), so without dropout the
+            # block's output there is the same for every agent: compute it once per branch.
+            first = ego_block(agent_tokens[:1], tree[:, :1], time_tokens,
+                              attend_ego_from(0), deterministic)  # (1, M, 1, D)
+            rest = ego_block(agent_tokens, tree[:, 1:], time_tokens, attend_ego_from(1),
+                             deterministic)  # (A, M, n - 1, D)
+            first = jnp.broadcast_to(first, (agent_tokens.shape[0],) + first.shape[1:])
+            ego_out = jnp.concatenate([first, rest], axis=2)
+        else:  # dropout (on the weights or in the block) differs between agents
+            ego_out = ego_block(agent_tokens, tree, time_tokens, attend_ego_from(0),
+                                deterministic)
         self.sow("intermediates", "scene_decoding", scene_out)
         self.sow("intermediates", "ego_condition_decoding", ego_out)
         if c.axis_attention:

@@ -122,8 +122,12 @@ class LayerNorm(nn.Module):
 
 
 def gelu(x):
-    """Exact (erf) GELU, as PyTorch's default."""
-    return jax.nn.gelu(x, approximate=False)
+    """Exact (erf) GELU as PyTorch's CPU kernel computes it: x * (1 + erf(x / sqrt 2)) / 2.
+
+    (jax.nn.gelu's erfc form is more accurate for x < -4, where GELU is below 1e-4 in
+    magnitude; both are within 1.1e-6 absolute of the exact value. XLA:CPU splits the erfc
+    form into three memory passes: on 38400 x 1024 float32 it took 128 ms, this 81 ms.)"""
+    return x * (0.5 + 0.5 * jax.lax.erf(x * np.float32(1.0 / np.sqrt(2.0))))
 
 
 ACTIVATIONS = {"relu": jax.nn.relu, "elu": jax.nn.elu, "gelu": gelu, "none": lambda x: x}

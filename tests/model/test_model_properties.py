@@ -280,3 +280,19 @@ def test_bad_tree_length_is_rejected(setups):
     enc = model.encode(params, scene, cfg=cfg)
     with pytest.raises(ValueError, match="35 steps; expected a multiple of 10"):
         model.decode(params, enc, scene, np.zeros((BRANCHES, 35, 6), np.float32), valid, cfg=cfg)
+
+
+@pytest.mark.parametrize("steps", [30, 80])
+def test_shared_first_ego_token_equals_per_agent_computation(steps):
+    """Eval mode computes the ego block's token 0 once per branch; with dropout rate 0 the
+    training path computes it for every agent: the predictions agree, invalid branch included."""
+    cfg = tiny(False, **{"model.dropout": 0.0})
+    params = model.init_params(jax.random.PRNGKey(4), cfg)
+    scene, tree, valid = inputs(6, steps=steps, invalid=(2,))
+    encoding = model.encode(params, scene, cfg=cfg)
+    shared = model.decode(params, encoding, scene, tree, valid, cfg=cfg)
+    per_agent = model.decode(params, encoding, scene, tree, valid, cfg=cfg,
+                             dropout_key=jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(shared), np.asarray(per_agent), rtol=1e-5, atol=1e-5)
+    # The check can fail: token 0's predictions do depend on the branch.
+    assert not np.allclose(shared[0, :, :10], shared[1, :, :10], atol=1e-4)
