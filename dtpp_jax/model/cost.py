@@ -136,8 +136,9 @@ def max_pooled_matmul(x, kernel, compute_dtype=jnp.float32):
     exact ties). The only ties here are the identical rows of invalid agents (relu(bias) of
     the layer below, as their inputs are zeroed): the kernel gradient is the same, and the
     rows' cotangents reach the same parameters through identical paths, so every parameter
-    gradient equals autodiff's. Written out as two einsums, it avoids the (M*A*T, I)
-    transpose copy that XLA:CPU builds for the autodiff backward. Being a custom_vjp,
+    gradient equals autodiff's. Written out (an einsum for x, dense_grad.weight_gradient
+    for the kernel, folded over a vmapped batch), it avoids the (M*A*T, I) transpose copy
+    that XLA:CPU builds for the autodiff backward. Being a custom_vjp,
     reverse mode only: jax.grad, jax.jacrev and reverse-over-reverse work; forward mode
     (jax.jvp, jax.jacfwd, jax.hessian = jacfwd of jacrev) through the cost network does not.
     """
