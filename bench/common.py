@@ -20,13 +20,18 @@ from train.allocator import loaded_allocator
 # elementwise ops and reductions (LayerNorm, max-pools, GELU tails) into those fusions; the
 # profile shows some of them running several times slower than the dot alone, worst under
 # vmap. Optimization barriers are stripped before fusion, so they cannot stop it.
-# 'individual_dot' gives YNNPACK only the dots. Measured on the loaded 2-core box: bf16
-# plan() 109 -> 84 ms, f32 plan() inconclusive (noise), the training step 2.3x SLOWER, so
-# it is an option to measure, not a default.
+# 'individual_dot' gives YNNPACK only the dots, and turns off XLA's tree-reduction rewrite,
+# which (once YNNPACK no longer takes the reductions) splits every reduction over more than
+# 32 elements into a reduce-window + reduce: in a bf16 encode the softmax's max and sum over
+# 236 keys took ~470 us per layer that way, ~230 us as plain reductions. Measured on the
+# 2-core box, in-process A/Bs: bf16 plan() 109 -> 84 ms (YNNPACK dots only), then 45.1 ->
+# 40.7 ms (no tree reduction, with cost.mean_over_steps); f32 plan() within noise of the
+# default preset; the training step 2.3x SLOWER, so it is an option to measure, not a default.
 COMPILER_OPTIONS = {
     "default": {},
     "individual_dot": {"xla_cpu_experimental_ynn_fusion_type":
-                       "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+                       "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
+                       "xla_disable_hlo_passes": "tree_reduction_rewriter"},
 }
 
 

@@ -162,6 +162,37 @@ def _max_pooled_bwd(compute_dtype, residuals, g):
 max_pooled_matmul.defvjp(_max_pooled_fwd, _max_pooled_bwd)
 
 
+def mean_over_steps(x):
+    """Mean over axis 1 of x (M, T, I) -> (M, I), summed as a chain of T slice additions.
+
+    Why: XLA:CPU's reduction over a non-minor axis of this shape is erratic: the same
+    (30, 10, 80, 256) max-then-mean took 0.8-1.0 ms or 3.6 ms depending on the compiler
+    options (and 3.6 ms for a transposed minor-axis mean); the slice chain fuses into one
+    pass and took 0.9 ms under every option tried. The gradient is the plain mean's.
+    """
+    return _chained_mean(x, x.shape[1])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _chained_mean(x, steps: int):
+    x = jax.lax.optimization_barrier(x)  # keeps the producer's reduction out of the chain
+    total = x[:, 0]
+    for step in range(1, steps):
+        total = total + x[:, step]
+    return total * (1.0 / steps)
+
+
+def _chained_mean_fwd(x, steps):
+    return _chained_mean(x, steps), None
+
+
+def _chained_mean_bwd(steps, _, g):
+    return (jnp.broadcast_to(g[:, None] * (1.0 / steps), (g.shape[0], steps) + g.shape[1:]),)
+
+
+_chained_mean.defvjp(_chained_mean_fwd, _chained_mean_bwd)
+
+
 class MaxPooledLinear(nn.Module):
     """max over axis 1 of (x @ W + b), computed as max(x @ W) + b (exact: adding a constant
     is monotone). __call__(x (M, A, T, F)) -> (M, T, features). Params as Linear.
@@ -198,7 +229,7 @@ class CostNet(nn.Module):
             [motion * keep[None, :, None, None], (attributes * keep[:, None])[None, :, None, :]])
         per_step = MaxPooledLinear(c.interaction_dim, c.compute_dtype,
                                    name="interaction_encoder_1")(jax.nn.relu(hidden))  # (M, T, I)
-        pooled = jnp.mean(per_step, axis=1)  # (after the max over agents) mean over time
+        pooled = mean_over_steps(per_step)  # (after the max over agents) mean over time
         latent = jax.nn.sigmoid(MLP((c.cost_hidden, c.num_latent_features), "elu",
                                     c.compute_dtype, name="interaction_decoder")(pooled))
         raw = MLP((c.cost_hidden, num_cost_weights(cfg=c)), "elu", c.compute_dtype,

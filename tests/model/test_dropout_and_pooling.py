@@ -1,12 +1,13 @@
-"""The hashed dropout mask (rate, independence, determinism, scaling) and the custom
-gradient of the cost network's max-pooled matmul (against autodiff of the plain form)."""
+"""The hashed dropout mask (rate, independence, determinism, scaling), the custom
+gradient of the cost network's max-pooled matmul (against autodiff of the plain form) and
+its chained mean over time steps (against jnp.mean)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import linen as nn
 
-from dtpp_jax.model.cost import max_pooled_matmul
+from dtpp_jax.model.cost import max_pooled_matmul, mean_over_steps
 from dtpp_jax.model.dropout import Dropout, dropout, keep_mask
 
 WORDS = jnp.asarray([12345, 678910], jnp.uint32)
@@ -94,6 +95,21 @@ def test_max_pooled_matmul_gradient_matches_central_differences():
         step = jnp.zeros_like(kernel).at[i, j].set(eps)
         numeric = (float(loss(kernel + step)) - float(loss(kernel - step))) / (2 * eps)
         assert grad[i, j] == pytest.approx(numeric, rel=2e-2, abs=2e-3)
+
+
+def test_mean_over_steps_matches_the_plain_mean_and_its_gradient():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(3, 4, 80, 6)), jnp.float32)  # vmapped (B, M, T, I)
+    chained = jax.jit(jax.vmap(mean_over_steps))
+    np.testing.assert_allclose(chained(x), jnp.mean(x, axis=2), rtol=1e-6, atol=1e-6)
+    weights = jnp.asarray(rng.normal(size=(3, 4, 6)), jnp.float32)
+    ours = lambda x: jnp.sum(jnp.sin(jax.vmap(mean_over_steps)(x)) * weights)  # noqa: E731
+    plain = lambda x: jnp.sum(jnp.sin(jnp.mean(x, axis=2)) * weights)  # noqa: E731
+    np.testing.assert_allclose(jax.grad(ours)(x), jax.grad(plain)(x), rtol=1e-5, atol=1e-7)
+    # one time step is its own mean; a step's change moves the mean by 1/T of it
+    np.testing.assert_array_equal(mean_over_steps(x[0, :, :1]), x[0, :, 0])
+    bumped = mean_over_steps(x[0].at[:, 7].add(8.0)) - mean_over_steps(x[0])
+    np.testing.assert_allclose(bumped, np.full((4, 6), 0.1), rtol=1e-4)
 
 
 def test_masks_differ_per_sample_under_jit_and_vmap_and_keep_dtype():
