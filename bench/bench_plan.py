@@ -3,13 +3,15 @@ encode, expand, predict, expand, predict, total) at batch 1, and batched through
 
     python -m bench.bench_plan [--configs reference,cpu] [--dtypes float32,bfloat16]
                                [--batches 16,64] [--xla individual_dot,default]
-                               [--agreement] [--out bench_plan.json]
+                               [--rounds 5] [--agreement] [--out bench_plan.json]
 
 Inputs: the shared nuPlan scene when present (../shared/data/nuplan_dtpp), else a synthetic
 scene. Every stage is a separately jitted function on precomputed inputs; `total` is the
 whole jitted plan(), also reported as GFLOP/s (XLA cost analysis). Includes the machine's
 matmul peak (f32, bf16) measured in the same run. --xla picks jax.jit compiler_options presets
-(bench.common.COMPILER_OPTIONS). --agreement compares bf16 with f32 plans on the shared
+(bench.common.COMPILER_OPTIONS). After the sweep, --rounds R times every variant's batch-1
+plan() again, in turn, R times ("interleaved_total_batch1": medians and ratios to the first
+variant that the VM's drifts reach alike; 0 skips it). --agreement compares bf16 with f32 plans on the shared
 nuPlan scenes and synthetic ones (chosen node / child, plan and prediction differences).
 """
 from __future__ import annotations
@@ -22,7 +24,8 @@ import jax
 import numpy as np
 
 import configs
-from bench.common import compiler_options, config_sweep, emit, result_header, time_call
+from bench.common import (compiler_options, config_sweep, emit, interleaved, result_header,
+                          time_call)
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.planner.branches import first_stage_branches
@@ -47,8 +50,10 @@ def bench_scene(cfg):
     return synthetic_sample(np.random.default_rng(0), scene_cfg=cfg.scene).scene
 
 
-def stage_timings(cfg, params, scene, repeats: int, xla: str = "default") -> dict:
-    """Batch-1 latency of each planning stage and of the whole plan()."""
+def stage_timings(cfg, params, scene, repeats: int, xla: str = "default",
+                  calls: dict | None = None, name: str = "") -> dict:
+    """Batch-1 latency of each planning stage and of the whole plan(); registers the warm
+    whole-plan call as calls[name] when `calls` is given (for bench.common.interleaved)."""
     pc = cfg.planner
     options = compiler_options(xla)
     jit = functools.partial(jax.jit, compiler_options=options)
@@ -90,6 +95,8 @@ def stage_timings(cfg, params, scene, repeats: int, xla: str = "default") -> dic
                                                     second.valid), repeats=repeats),
         "total": time_call(lambda: full(params, scene), repeats=repeats),
     }
+    if calls is not None:
+        calls[name] = lambda: full(params, scene)
     out["gflop_per_plan"] = flops / 1e9
     out["gflops_achieved"] = flops / (out["total"]["median_ms"] * 1e-3) / 1e9
     return out
@@ -163,23 +170,33 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--xla", default="individual_dot,default",
                         help="comma list of bench.common.COMPILER_OPTIONS presets")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="interleaved rounds of the batch-1 plan() over all variants")
     parser.add_argument("--agreement", action="store_true",
                         help="also compare bf16 with f32 plans on a few scenes")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     result = result_header()
+    calls = {}
     for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
         params = model.init_params(jax.random.PRNGKey(0), cfg)
         scene = bench_scene(cfg)
         run = {"config": name, "compute_dtype": dtype, "xla": xla,
                "params": model.count_params(params),
-               "latency_batch1": stage_timings(cfg, params, scene, args.repeats, xla),
+               "latency_batch1": stage_timings(cfg, params, scene, args.repeats, xla, calls,
+                                               f"{name}/{dtype}/{xla}"),
                "throughput": [throughput(cfg, params, scene, int(b),
                                          max(args.repeats // 2, 3), xla)
                               for b in args.batches.split(",") if b]}
         result["runs"].append(run)
         print(f"{name}/{dtype}/{xla}: total "
               f"{run['latency_batch1']['total']['median_ms']:.1f} ms", flush=True)
+    if args.rounds > 0:
+        result["interleaved_total_batch1"] = interleaved(calls, rounds=args.rounds,
+                                                         repeats=args.repeats)
+        for key, timing in result["interleaved_total_batch1"].items():
+            print(f"interleaved {key}: {timing['median_ms']:.1f} ms "
+                  f"(x{timing['ratio_to_first']:.3f} of the first)", flush=True)
     if args.agreement:
         result["bf16_agreement"] = [dtype_agreement(name, xla=args.xla.split(",")[0])
                                     for name in args.configs.split(",")]

@@ -2,7 +2,7 @@
 
     python -m bench.bench_train [--configs reference,cpu] [--dtypes float32,bfloat16]
                                 [--batch 16] [--xla default,individual_dot]
-                                [--set model.attention_dropout=false] [--out FILE]
+                                [--set model.attention_dropout=false] [--rounds 3] [--out FILE]
 
 The batch is the shared nuPlan samples repeated to B when present (../shared/data/
 nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
@@ -11,7 +11,9 @@ dtpp_jax.training.step.make_train_step with dtpp_jax.training.optim.make_optimiz
 repeats after warm-up, samples/s, compile time, the step's FLOPs (XLA cost analysis) and
 GFLOP/s beside the machine's matmul peak measured in the same run, and memory: the step's
 argument/output/temporary buffers (XLA memory analysis) and the process's peak RSS (which
-grows over the run: each config's figure includes the ones before). Prints JSON.
+grows over the run: each config's figure includes the ones before). After the sweep,
+--rounds R times every variant's step again, in turn, R times ("interleaved_step": medians
+and ratios to the first variant, which the VM's drifts reach alike; 0 skips it). Prints JSON.
 """
 from __future__ import annotations
 
@@ -24,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.common import compiler_options, config_sweep, emit, result_header, time_call
+from bench.common import (compiler_options, config_sweep, emit, interleaved, result_header,
+                          time_call)
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.scene import stack
@@ -50,8 +53,10 @@ def bench_batch(cfg, batch: int):
     return stack(synthetic_batch(0, batch, scene_cfg=cfg.scene)), "synthetic"
 
 
-def step_timing(cfg, batch: int, repeats: int, xla: str) -> dict:
-    """Compile and time one training step for `cfg` at `batch` samples."""
+def step_timing(cfg, batch: int, repeats: int, xla: str, calls: dict | None = None,
+                name: str = "") -> dict:
+    """Compile and time one training step for `cfg` at `batch` samples; registers the warm
+    step as calls[name] when `calls` is given (for bench.common.interleaved)."""
     params = model.init_params(jax.random.PRNGKey(0), cfg)
     optimizer = make_optimizer(cfg.optim, steps_per_epoch=1000)
     opt_state = optimizer.init(params)
@@ -75,6 +80,8 @@ def step_timing(cfg, batch: int, repeats: int, xla: str) -> dict:
 
     timing = time_call(run, repeats=repeats, warmup=1)
     loss = float(run())
+    if calls is not None:
+        calls[name] = run
     return {"batch": batch, "data": source, "xla": xla, "compile_s": compile_s,
             "gflop_per_step": flops / 1e9,
             "gflops_achieved": flops / (timing["median_ms"] * 1e-3) / 1e9,
@@ -104,17 +111,26 @@ def main(argv=None) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every run, e.g. --set "
                              "model.attention_dropout=false (repeatable)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="interleaved rounds of the step over all variants")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     overrides = parse_overrides(args.set)
     result = result_header()
+    calls = {}
     for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
         cfg = replace(cfg, **overrides)
         run = {"config": name, "compute_dtype": dtype, "overrides": overrides,
-               **step_timing(cfg, args.batch, args.repeats, xla)}
+               **step_timing(cfg, args.batch, args.repeats, xla, calls,
+                             f"{name}/{dtype}/{xla}")}
         result["runs"].append(run)
         print(f"{name}/{dtype}/{xla}: train step {run['median_ms']:.0f} ms "
               f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
+    if args.rounds > 0:
+        result["interleaved_step"] = interleaved(calls, rounds=args.rounds, repeats=1)
+        for key, timing in result["interleaved_step"].items():
+            print(f"interleaved {key}: {timing['median_ms']:.0f} ms "
+                  f"(x{timing['ratio_to_first']:.3f} of the first)", flush=True)
     emit(result, args.out)
 
 

@@ -60,6 +60,23 @@ def time_call(fn: Callable[[], Any], *, repeats: int = 7, warmup: int = 2) -> di
             "repeats": repeats}
 
 
+def interleaved(calls: dict[str, Callable[[], Any]], *, rounds: int, repeats: int) -> dict:
+    """Time several warm calls in turn: in each of `rounds` rounds every call runs `repeats`
+    times (its median kept), so the VM's slow speed drifts reach all calls alike.
+
+    Returns {name: {"median_ms": median of the round medians, "rounds_ms": [...],
+    "ratio_to_first": median over rounds of (its round median / the first call's)}}.
+    """
+    per_round = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, fn in calls.items():
+            per_round[name].append(time_call(fn, repeats=repeats, warmup=0)["median_ms"])
+    first = per_round[next(iter(calls))] if calls else []
+    return {name: {"median_ms": statistics.median(times), "rounds_ms": times,
+                   "ratio_to_first": statistics.median(t / f for t, f in zip(times, first))}
+            for name, times in per_round.items()}
+
+
 def machine() -> dict:
     """What the numbers were measured on."""
     cpu = ""
