@@ -25,8 +25,9 @@ from train.allocator import loaded_allocator
 # 32 elements into a reduce-window + reduce: in a bf16 encode the softmax's max and sum over
 # 236 keys took ~470 us per layer that way, ~230 us as plain reductions. Measured on the
 # 2-core box, in-process A/Bs: bf16 plan() 109 -> 84 ms (YNNPACK dots only), then 45.1 ->
-# 40.7 ms (no tree reduction, with cost.mean_over_steps); f32 plan() within noise of the
-# default preset; the training step 2.3x SLOWER, so it is an option to measure, not a default.
+# 40.7 ms (no tree reduction, with cost.mean_over_steps; default preset 48.7 ms); f32 95.0 ->
+# 85.0 ms (default 90.9 ms); the training step 2.3x SLOWER, so it is an option for planning,
+# not a default.
 COMPILER_OPTIONS = {
     "default": {},
     "individual_dot": {"xla_cpu_experimental_ynn_fusion_type":
