@@ -4,7 +4,7 @@ the wall time of 100 scenes x 15 s.
     python -m bench.bench_closed_loop [--data ../shared/data/scenarionet]
         [--planners log_replay,constant_velocity,idm,pdm_closed,dtpp] [--batches 1,8]
         [--scenes 100] [--steps 150] [--reactive] [--checkpoint DIR] [--config cpu]
-        [--out FILE]
+        [--xla individual_dot] [--out FILE]
 
 The scenes are the data folder's scenarios whose log allows `--steps` steps after t0 (15 s
 by default), cycled to `--scenes` scenes. For each planner and batch size B, one batch is run
@@ -21,9 +21,10 @@ import time
 from pathlib import Path
 
 import configs
-from bench.common import emit, machine
+from bench.common import COMPILER_OPTIONS, emit, machine
 from train import closed_loop
 from train.allocator import use_tcmalloc
+from train.xla_options import EVALUATION_PRESET
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -37,13 +38,14 @@ def full_length_worlds(data: str, cfg, steps: int, count: int):
     return [full[i % len(full)] for i in range(count)], len(full)
 
 
-def planner_rates(name, cfg, params, worlds, batches, reactive: bool) -> list[dict]:
+def planner_rates(name, cfg, params, worlds, batches, reactive: bool,
+                  xla: str = EVALUATION_PRESET) -> list[dict]:
     """Cold and warm scene-steps/s of one planner at each batch size."""
     rows = []
     for batch in batches:
         two = worlds[:batch] * 2  # two batches of equal length: compile + warm
         _, timing, _ = closed_loop.simulate_planner(name, cfg, params, two, reactive=reactive,
-                                                    batch_size=batch)
+                                                    batch_size=batch, xla=xla)
         rows.append({"batch": batch, "first_call_seconds": timing["first_call_seconds"],
                      "warm_scene_steps_per_second": timing["warm_scene_steps_per_second"]})
     return rows
@@ -62,6 +64,8 @@ def main(argv=None) -> None:
     parser.add_argument("--reactive", action="store_true")
     parser.add_argument("--checkpoint")
     parser.add_argument("--config", default="cpu")
+    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
+                        help="jit compiler-option preset of the simulation (train.xla_options)")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     cfg = configs.load(args.config)
@@ -71,9 +75,9 @@ def main(argv=None) -> None:
     params, origin = closed_loop.planner_params(cfg, args.checkpoint, planners)
     result = {"machine": machine(), "data": args.data, "distinct_scenes": distinct,
               "scenes": args.scenes, "steps": args.steps, "reactive": args.reactive,
-              "params": origin, "planners": {}}
+              "xla": args.xla, "params": origin, "planners": {}}
     for name in planners:
-        rates = planner_rates(name, cfg, params, worlds, batches, args.reactive)
+        rates = planner_rates(name, cfg, params, worlds, batches, args.reactive, args.xla)
         best = max(rates, key=lambda r: r["warm_scene_steps_per_second"] or 0.0)
         entry = {"rates": rates, "best_batch": best["batch"]}
         total_steps = args.scenes * args.steps

@@ -9,10 +9,11 @@ Inputs: the shared nuPlan scene when present (../shared/data/nuplan_dtpp), else 
 scene. Every stage is a separately jitted function on precomputed inputs; `total` is the
 whole jitted plan(), also reported as GFLOP/s (XLA cost analysis). Includes the machine's
 matmul peak (f32, bf16) measured in the same run. --xla picks jax.jit compiler_options presets
-(bench.common.COMPILER_OPTIONS). After the sweep, --rounds R times every variant's batch-1
-plan() again, in turn, R times ("interleaved_total_batch1": medians and ratios to the first
-variant that the VM's drifts reach alike; 0 skips it). --agreement compares bf16 with f32 plans on the shared
-nuPlan scenes and synthetic ones (chosen node / child, plan and prediction differences).
+(train.xla_options.COMPILER_OPTIONS). After the sweep, --rounds R times every variant's
+batch-1 plan() again, in turn, R times ("interleaved_total_batch1": medians and ratios to the
+first variant, which the VM's drifts reach alike; 0 skips it). --agreement compares bf16 with
+f32 plans on the shared nuPlan scenes and synthetic ones (chosen node / child, plan and
+prediction differences).
 """
 from __future__ import annotations
 
@@ -169,7 +170,7 @@ def main(argv=None) -> None:
     parser.add_argument("--batches", default="16,64")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--xla", default="individual_dot,default",
-                        help="comma list of bench.common.COMPILER_OPTIONS presets")
+                        help="comma list of train.xla_options.COMPILER_OPTIONS presets")
     parser.add_argument("--rounds", type=int, default=5,
                         help="interleaved rounds of the batch-1 plan() over all variants")
     parser.add_argument("--agreement", action="store_true",

@@ -107,7 +107,7 @@ def main(argv=None) -> None:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--xla", default="default",
-                        help="comma list of bench.common.COMPILER_OPTIONS presets")
+                        help="comma list of train.xla_options.COMPILER_OPTIONS presets")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every run, e.g. --set "
                              "model.attention_dropout=false (repeatable)")

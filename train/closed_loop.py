@@ -32,6 +32,7 @@ from dtpp_jax.sim import agent_paths, rollout, world as world_lib
 from dtpp_jax.sim.metrics import METRICS
 from dtpp_jax.sim.sim_config import SimConfig
 from train.allocator import use_tcmalloc
+from train.xla_options import COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 MIN_FUTURE_STEPS = 30  # 3 s of log after t0, at least
@@ -83,9 +84,10 @@ def batches(worlds, batch_size: int):
 
 def simulate_planner(name: str, cfg: Config, params, worlds, *, reactive: bool,
                      batch_size: int, sim_cfg: SimConfig = SimConfig(), seed: int = 0,
-                     lane_half_width: float = rollout.LANE_HALF_WIDTH_M):
-    """Run one planner on every world. Returns (per-scene dicts, timing dict, outputs by
-    world index (numpy ClosedLoopOutput))."""
+                     lane_half_width: float = rollout.LANE_HALF_WIDTH_M,
+                     xla: str = EVALUATION_PRESET):
+    """Run one planner on every world (compiled with the train.xla_options preset `xla`).
+    Returns (per-scene dicts, timing dict, outputs by world index (numpy ClosedLoopOutput))."""
     planner = make_planner(name, cfg=cfg)
     compiled: dict[int, callable] = {}
     agents = [agent_paths.reactive_agents(w) for _, w, _ in worlds] if reactive else None
@@ -100,7 +102,7 @@ def simulate_planner(name: str, cfg: Config, params, worlds, *, reactive: bool,
                 rollout.simulate, planner, num_steps=steps, reactive=reactive,
                 scene_cfg=cfg.scene, planner_cfg=cfg.planner, sim_cfg=sim_cfg,
                 lane_half_width=lane_half_width),
-                in_axes=(None, 0, 0)))
+                in_axes=(None, 0, 0)), compiler_options=compiler_options(xla))
             first = True
         else:
             first = False
@@ -125,7 +127,7 @@ def simulate_planner(name: str, cfg: Config, params, worlds, *, reactive: bool,
               "scene_steps": total_steps,
               "scene_steps_per_second": total_steps / max(cold + warm, 1e-9),
               "warm_scene_steps_per_second": warm_steps / warm if warm_steps else None,
-              "batch_size": batch_size}
+              "batch_size": batch_size, "xla": xla}
     return [records[i] for i in sorted(records)], timing, outputs
 
 
@@ -169,11 +171,13 @@ def planner_params(cfg: Config, checkpoint_dir: str | None, planners) -> tuple[o
 def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out_dir: Path, *,
                        planners=("log_replay", "constant_velocity"), reactive: bool = False,
                        batch_size: int = 8, max_scenes: int = 0, num_steps: int = 150,
-                       lane_half_width: float = rollout.LANE_HALF_WIDTH_M, files=None) -> dict:
+                       lane_half_width: float = rollout.LANE_HALF_WIDTH_M, files=None,
+                       xla: str = EVALUATION_PRESET) -> dict:
     """Closed-loop evaluation of several planners (module docstring); returns the JSON dict.
 
     files: evaluate exactly these .pkl files (e.g. a held-out split) instead of data_dir's.
     lane_half_width: m, the metrics' lane half width where the map gives none (sim.rollout).
+    xla: the train.xla_options compiler-option preset of the simulation's jit.
     """
     unknown = [p for p in planners if p not in PLANNERS]
     if unknown:
@@ -195,7 +199,7 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
     for name in planners:
         records, timing, outputs = simulate_planner(name, cfg, params, worlds,
                                                     reactive=reactive, batch_size=batch_size,
-                                                    lane_half_width=lane_half_width)
+                                                    lane_half_width=lane_half_width, xla=xla)
         report["planners"][name] = {"summary": {**aggregate(records, reactive=reactive),
                                                 **timing}, "per_scene": records}
         figures += [_figure_item(worlds[i], outputs[i], name) for i in
@@ -255,13 +259,15 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--lane-half-width", type=float, default=rollout.LANE_HALF_WIDTH_M,
                         help="m, the lane half width where the map gives none")
+    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
+                        help="jit compiler-option preset (train.xla_options)")
     args = parser.parse_args(argv)
     import configs
 
     closed_loop_report(configs.load(args.config), args.checkpoint, args.data, Path(args.out),
                        planners=tuple(args.planner.split(",")), reactive=args.reactive,
                        batch_size=args.batch, max_scenes=args.max_scenes, num_steps=args.steps,
-                       lane_half_width=args.lane_half_width)
+                       lane_half_width=args.lane_half_width, xla=args.xla)
 
 
 if __name__ == "__main__":

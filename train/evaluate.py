@@ -28,6 +28,7 @@ from dtpp_jax.training.optim import make_optimizer
 from train import checkpoint
 from train.train import abstract_state
 from train.allocator import use_tcmalloc
+from train.xla_options import COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 
@@ -45,9 +46,11 @@ def load_params(checkpoint_dir: str, cfg: Config | None = None):
 
 
 def open_loop_metrics(planner: str, cfg: Config, params, dataset, *, batch_size: int,
-                      max_batches: int = 0) -> dict:
-    """Aggregate and per-scene open-loop metrics of one planner on a ShardDataset."""
-    fn = jax.jit(functools.partial(open_loop_eval.sample_metrics, make_planner(planner, cfg=cfg)))
+                      max_batches: int = 0, xla: str = EVALUATION_PRESET) -> dict:
+    """Aggregate and per-scene open-loop metrics of one planner on a ShardDataset (jitted
+    with the train.xla_options compiler-option preset `xla`)."""
+    fn = jax.jit(functools.partial(open_loop_eval.sample_metrics, make_planner(planner, cfg=cfg)),
+                 compiler_options=compiler_options(xla))
     num = len(dataset)
     batch_size = min(batch_size, num)
     order = np.arange(num)
@@ -89,13 +92,14 @@ def _fmt(value) -> str:
     return f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
-def tree_figures(cfg: Config, params, dataset, out_png: Path, count: int = 4) -> None:
+def tree_figures(cfg: Config, params, dataset, out_png: Path, count: int = 4,
+                 xla: str = EVALUATION_PRESET) -> None:
     """Plot DTPP's planned trees with predicted scenario trees for a few samples."""
     from dtpp_jax.eval.plots import save_tree_figure
     from dtpp_jax.planner.plan import plan
     from dtpp_jax.scene import index
 
-    planner = jax.jit(functools.partial(plan, cfg=cfg))
+    planner = jax.jit(functools.partial(plan, cfg=cfg), compiler_options=compiler_options(xla))
     picks = np.linspace(0, len(dataset) - 1, count).astype(int)
     items = []
     for i in picks:
@@ -107,8 +111,9 @@ def tree_figures(cfg: Config, params, dataset, out_png: Path, count: int = 4) ->
 
 def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out_dir: Path, *,
                      planners=("dtpp", "constant_velocity"), split: str = "val",
-                     batch_size: int = 16) -> dict:
-    """Open-loop evaluation of several planners; writes JSON, report.md and trees.png."""
+                     batch_size: int = 16, xla: str = EVALUATION_PRESET) -> dict:
+    """Open-loop evaluation of several planners; writes JSON, report.md and trees.png.
+    xla: the train.xla_options compiler-option preset of the planners' jit."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = shards.load_split(data_dir, split, scene_cfg=cfg.scene)
@@ -119,7 +124,8 @@ def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out
     for name in planners:
         if name in NEEDS_PARAMS and params is None:
             params = model.init_params(jax.random.PRNGKey(cfg.seed), cfg)
-        results[name] = open_loop_metrics(name, cfg, params, dataset, batch_size=batch_size)
+        results[name] = open_loop_metrics(name, cfg, params, dataset, batch_size=batch_size,
+                                          xla=xla)
     (out_dir / "open_loop.json").write_text(json.dumps(results, indent=2, default=float))
     columns = ["planner", "scenes", "samples", "open_loop_score", "plan_ade_3s", "plan_fde_3s",
                "plan_ade_8s", "plan_fde_8s", "plan_ahe_8s"]
@@ -128,7 +134,7 @@ def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out
              "Open loop (ego follows the log; errors in m / rad; score: nuPlan OLS in [0, 1]).",
              "", table]
     if params is not None:
-        tree_figures(cfg, params, dataset, out_dir / "trees.png")
+        tree_figures(cfg, params, dataset, out_dir / "trees.png", xla=xla)
         lines += ["", "![planned trees](trees.png)"]
     curves = Path(checkpoint_dir or "") / "curves.png"
     if checkpoint_dir and curves.exists():
@@ -150,18 +156,20 @@ def main(argv=None) -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", required=True)
     parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
+                        help="jit compiler-option preset (train.xla_options)")
     args = parser.parse_args(argv)
     cfg = configs.load(args.config)
     planners = tuple(args.planner.split(","))
     if args.mode == "open_loop":
         open_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
-                         split=args.split, batch_size=args.batch)
+                         split=args.split, batch_size=args.batch, xla=args.xla)
     else:
         from train.closed_loop import closed_loop_report
 
         closed_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
                            reactive=args.mode == "closed_loop_reactive",
-                           batch_size=args.batch)
+                           batch_size=args.batch, xla=args.xla)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
-"""The benchmarks' XLA:CPU compiler presets (bench.common.COMPILER_OPTIONS) change speed,
-not results: plan() compiled under every preset plans as the default compilation does, and
-each preset really reaches the compiler (its program differs from the default's)."""
+"""The XLA:CPU compiler-option presets (train.xla_options; evaluation and the benchmarks
+compile with them) change speed, not results: plan() compiled under every preset plans as
+the default compilation does, and each preset really reaches the compiler (its program
+differs from the default's)."""
 import functools
 
 import jax
@@ -8,10 +9,10 @@ import numpy as np
 import pytest
 
 import configs
-from bench.common import COMPILER_OPTIONS, compiler_options
 from dtpp_jax import model
 from dtpp_jax.data.synthetic import synthetic_sample
 from dtpp_jax.planner.plan import plan
+from train.xla_options import COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options
 
 CFG = configs.load("tiny")
 
@@ -27,6 +28,12 @@ def inputs():
 def _compiled(options, params, scene):
     return jax.jit(functools.partial(plan, cfg=CFG), compiler_options=options).lower(
         params, scene).compile()
+
+
+def test_evaluation_preset_exists():
+    assert EVALUATION_PRESET in COMPILER_OPTIONS
+    with pytest.raises(ValueError, match="unknown compiler options"):
+        compiler_options("fastest")
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the presets are XLA:CPU options")
