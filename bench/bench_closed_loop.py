@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 
 import configs
-from bench.common import COMPILER_OPTIONS, emit, machine
+from bench.common import emit, machine
 from train import closed_loop
 from train.allocator import use_tcmalloc
-from train.xla_options import EVALUATION_PRESET
+from train.xla_options import EVALUATION_PRESET, add_xla_argument
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -64,8 +64,7 @@ def main(argv=None) -> None:
     parser.add_argument("--reactive", action="store_true")
     parser.add_argument("--checkpoint")
     parser.add_argument("--config", default="cpu")
-    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
-                        help="jit compiler-option preset of the simulation (train.xla_options)")
+    add_xla_argument(parser, "the simulation")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     cfg = configs.load(args.config)

@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 import configs
-from bench.common import (compiler_options, config_sweep, emit, interleaved, result_header,
-                          time_call)
+from bench.common import (compiler_options, config_sweep, emit, interleaved,
+                          print_interleaved, result_header, time_call)
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.planner.branches import first_stage_branches
@@ -195,9 +195,7 @@ def main(argv=None) -> None:
     if args.rounds > 0:
         result["interleaved_total_batch1"] = interleaved(calls, rounds=args.rounds,
                                                          repeats=args.repeats)
-        for key, timing in result["interleaved_total_batch1"].items():
-            print(f"interleaved {key}: {timing['median_ms']:.1f} ms "
-                  f"(x{timing['ratio_to_first']:.3f} of the first)", flush=True)
+        print_interleaved(result["interleaved_total_batch1"], decimals=1)
     if args.agreement:
         result["bf16_agreement"] = [dtype_agreement(name, xla=args.xla.split(",")[0])
                                     for name in args.configs.split(",")]

@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.common import (compiler_options, config_sweep, emit, interleaved, result_header,
-                          time_call)
+from bench.common import (compiler_options, config_sweep, emit, interleaved,
+                          print_interleaved, result_header, time_call)
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.scene import stack
@@ -128,9 +128,7 @@ def main(argv=None) -> None:
               f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
     if args.rounds > 0:
         result["interleaved_step"] = interleaved(calls, rounds=args.rounds, repeats=1)
-        for key, timing in result["interleaved_step"].items():
-            print(f"interleaved {key}: {timing['median_ms']:.0f} ms "
-                  f"(x{timing['ratio_to_first']:.3f} of the first)", flush=True)
+        print_interleaved(result["interleaved_step"], decimals=0)
     emit(result, args.out)
 
 

@@ -55,6 +55,13 @@ def interleaved(calls: dict[str, Callable[[], Any]], *, rounds: int, repeats: in
             for name, times in per_round.items()}
 
 
+def print_interleaved(timings: dict, decimals: int) -> None:
+    """One line per variant of an `interleaved` result: its median (ms) and ratio."""
+    for name, timing in timings.items():
+        print(f"interleaved {name}: {timing['median_ms']:.{decimals}f} ms "
+              f"(x{timing['ratio_to_first']:.3f} of the first)", flush=True)
+
+
 def machine() -> dict:
     """What the numbers were measured on."""
     cpu = ""

@@ -32,7 +32,7 @@ from dtpp_jax.sim import agent_paths, rollout, world as world_lib
 from dtpp_jax.sim.metrics import METRICS
 from dtpp_jax.sim.sim_config import SimConfig
 from train.allocator import use_tcmalloc
-from train.xla_options import COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options
+from train.xla_options import EVALUATION_PRESET, add_xla_argument, compiler_options
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 MIN_FUTURE_STEPS = 30  # 3 s of log after t0, at least
@@ -259,8 +259,7 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--lane-half-width", type=float, default=rollout.LANE_HALF_WIDTH_M,
                         help="m, the lane half width where the map gives none")
-    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
-                        help="jit compiler-option preset (train.xla_options)")
+    add_xla_argument(parser, "the simulation")
     args = parser.parse_args(argv)
     import configs
 

@@ -28,7 +28,7 @@ from dtpp_jax.training.optim import make_optimizer
 from train import checkpoint
 from train.train import abstract_state
 from train.allocator import use_tcmalloc
-from train.xla_options import COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options
+from train.xla_options import EVALUATION_PRESET, add_xla_argument, compiler_options
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 
@@ -156,8 +156,7 @@ def main(argv=None) -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", required=True)
     parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
-                        help="jit compiler-option preset (train.xla_options)")
+    add_xla_argument(parser, "the planners")
     args = parser.parse_args(argv)
     cfg = configs.load(args.config)
     planners = tuple(args.planner.split(","))

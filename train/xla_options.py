@@ -39,3 +39,9 @@ def compiler_options(name: str) -> dict:
 # this one, identical scores): DTPP 33.7 -> 38.0 scene-steps/s at batch 1 and 38.1 -> 44.2 at
 # batch 8, PDM-style 106 -> 144 (batch 1), IDM 561 -> 615 (batch 8).
 EVALUATION_PRESET = "individual_dot"
+
+
+def add_xla_argument(parser, what: str = "the evaluation") -> None:
+    """Add `--xla PRESET` (default EVALUATION_PRESET) to an argparse parser."""
+    parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),
+                        help=f"jit compiler-option preset of {what} (train.xla_options)")
