@@ -10,7 +10,10 @@ import jax
 # XLA:CPU (jax 0.10) hands dots to YNNPACK and by default also pulls neighbouring
 # elementwise ops and reductions (LayerNorm, max-pools, GELU tails) into those fusions; the
 # profile shows some of them running several times slower than the dot alone, worst under
-# vmap. Optimization barriers are stripped before fusion, so they cannot stop it.
+# vmap. Optimization barriers are no reliable fence against XLA's own rewrites here (one
+# between a transpose and a bf16 dot did not stop XLA folding the transpose into the dot and
+# running it in f32), though the cost network's barriers measurably help; the presets change
+# the fusion passes instead.
 # 'individual_dot' gives YNNPACK only the dots, and turns off XLA's tree-reduction rewrite,
 # which (once YNNPACK no longer takes the reductions) splits every reduction over more than
 # 32 elements into a reduce-window + reduce: in a bf16 encode the softmax's max and sum over
