@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 import configs
-from bench.common import (compiler_options, config_sweep, emit, interleaved,
-                          print_interleaved, result_header, time_call)
+from bench.common import (config_sweep, emit, interleaved, print_interleaved,
+                          result_header, time_call)
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.planner.branches import first_stage_branches
@@ -35,6 +35,7 @@ from dtpp_jax.planner.selection import masked_top_k
 from dtpp_jax.planner.tree import second_stage_branches
 from dtpp_jax.scene import stack
 from train.allocator import use_tcmalloc
+from train.xla_options import compiler_options
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 

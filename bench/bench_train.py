@@ -26,14 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.common import (compiler_options, config_sweep, emit, interleaved,
-                          print_interleaved, result_header, time_call)
+from bench.common import (config_sweep, emit, interleaved, print_interleaved,
+                          result_header, time_call)
 from dtpp_jax import model
 from dtpp_jax.config import replace
 from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
 from train.allocator import use_tcmalloc
+from train.xla_options import compiler_options
 from train.train import parse_overrides
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"

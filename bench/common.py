@@ -14,11 +14,6 @@ import jax
 import jax.numpy as jnp
 
 from train.allocator import loaded_allocator
-from train import xla_options
-
-# The jit compiler-option presets live with the command-line programs; re-exported here.
-COMPILER_OPTIONS = xla_options.COMPILER_OPTIONS
-compiler_options = xla_options.compiler_options
 
 
 def block(tree: Any) -> Any:
