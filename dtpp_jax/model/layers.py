@@ -14,7 +14,7 @@ import numpy as np
 from flax import linen as nn
 
 from dtpp_jax.model.dense_grad import dense
-from dtpp_jax.model.dropout import Dropout
+from dtpp_jax.model.ffn import feed_forward, gelu
 
 LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
 
@@ -121,15 +121,6 @@ class LayerNorm(nn.Module):
         return layer_norm(x, scale, bias)
 
 
-def gelu(x):
-    """Exact (erf) GELU as PyTorch's CPU kernel computes it: x * (1 + erf(x / sqrt 2)) / 2.
-
-    (jax.nn.gelu's erfc form is more accurate for x < -4, where GELU is below 1e-4 in
-    magnitude; both are within 1.1e-6 absolute of the exact value. XLA:CPU splits the erfc
-    form into three memory passes: on 38400 x 1024 float32 it took 128 ms, this 81 ms.)"""
-    return x * (0.5 + 0.5 * jax.lax.erf(x * np.float32(1.0 / np.sqrt(2.0))))
-
-
 ACTIVATIONS = {"relu": jax.nn.relu, "elu": jax.nn.elu, "gelu": gelu, "none": lambda x: x}
 
 
@@ -153,8 +144,23 @@ class MLP(nn.Module):
         return x
 
 
+class LinearParams(nn.Module):
+    """A Linear layer's parameters without the layer: __call__(fan_in) -> (kernel (fan_in,
+    features), bias (features,)), initialised as Linear's (for layers that fuse their matmuls)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, fan_in: int):
+        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
+        return kernel, self.param("bias", torch_uniform(fan_in), (self.features,))
+
+
 class FeedForward(nn.Module):
-    """Transformer FFN: Linear(ff) -> exact GELU -> dropout -> Linear(dim). (..., D) -> (..., D)."""
+    """Transformer FFN: Linear(ff) -> exact GELU -> dropout -> Linear(dim). (..., D) -> (..., D).
+
+    Parameters as two Linear layers (linear_in, linear_out); computed by
+    dtpp_jax.model.ffn.feed_forward (one reverse rule for the whole layer)."""
 
     ff_dim: int
     dropout: float = 0.0
@@ -162,6 +168,10 @@ class FeedForward(nn.Module):
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
-        h = gelu(Linear(self.ff_dim, self.compute_dtype, name="linear_in")(x))
-        h = Dropout(self.dropout)(h, deterministic=deterministic)
-        return Linear(x.shape[-1], self.compute_dtype, name="linear_out")(h)
+        dim = x.shape[-1]
+        w1, b1 = LinearParams(self.ff_dim, name="linear_in")(dim)
+        w2, b2 = LinearParams(dim, name="linear_out")(self.ff_dim)
+        rate = 0.0 if deterministic else self.dropout
+        words = (jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32) if rate > 0.0
+                 else jnp.zeros((2,), jnp.uint32))
+        return feed_forward(x, w1, b1, w2, b2, words, rate, dtype_of(self.compute_dtype))
