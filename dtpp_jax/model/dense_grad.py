@@ -17,7 +17,10 @@ Reverse mode only (jax.grad, jax.vjp, jax.jacrev, and jax.grad of a gradient); f
 (jax.jvp, jax.jacfwd, jax.hessian) through these matmuls is not supported, as for any
 jax.custom_vjp.
 Measured on the 2-core CPU, gradient of a vmapped FFN (16 x 2400 rows, 256 -> 1024 -> 256):
-float32 2.54 -> 1.04 s, bfloat16 2.44 -> 0.72 s against autodiff.
+float32 2.54 -> 1.04 s, bfloat16 2.44 -> 0.72 s against autodiff. In bfloat16 the weight
+gradient's dot runs in the matmul library on an explicit transposed copy of its narrower
+operand (`_transposed_copy`): the reference-size bfloat16 training step 3.85 -> 3.38 s
+(in-process A/B, batch 16).
 """
 from __future__ import annotations
 
@@ -44,10 +47,41 @@ def weight_gradient(x, g, weight):
     return _folded_weight_gradient(x, g, weight)
 
 
+def _transposed_copy(a):
+    """a (..., R, F) -> its last two axes swapped (..., F, R), written so that XLA keeps it a
+    copy of its own.
+
+    XLA:CPU folds a plain transpose into the dot that consumes it (as a contracting
+    dimension), and its matmul library (YNNPACK) takes only row-major operands, so such a dot
+    is run by XLA itself in float32 (bfloat16 operands converted). Through a reshape to
+    (..., p, R / p, F) the transpose stays a separate copy and the dot stays in the library,
+    in the compute dtype. Rows with no factor p (a prime R) fall back to the plain transpose."""
+    *lead, rows, features = a.shape
+    p = next((p for p in range(2, 16) if rows % p == 0), None)
+    if p is None or rows < 2 * p:
+        return jnp.swapaxes(a, -1, -2)
+    n = len(lead)
+    blocks = jnp.reshape(a, (*lead, p, rows // p, features))
+    blocks = jnp.transpose(blocks, (*range(n), n + 2, n, n + 1))
+    return jnp.reshape(blocks, (*lead, features, rows))
+
+
 @custom_batching.custom_vmap
 def _folded_weight_gradient(x, g, weight):
     del weight
-    return jnp.matmul(_folded(x).T, _folded(g), preferred_element_type=jnp.float32)
+    x, g = _folded(x), _folded(g)
+    if x.dtype != jnp.bfloat16 or g.dtype != jnp.bfloat16:
+        # float32: XLA's own dot takes the transposed operand directly, faster than a copy
+        # plus the library's dot (reference-size training step 5.2 vs 5.9 s).
+        return jnp.matmul(x.T, g, preferred_element_type=jnp.float32)
+    # Transpose the narrower operand (fewer bytes to copy). (Splitting the long contraction
+    # into row chunks, one batched dot and a sum, made the training step 19 % slower.)
+    if x.shape[1] <= g.shape[1]:
+        return jnp.matmul(_transposed_copy(x), g, preferred_element_type=jnp.float32)
+    # dW^T = g^T x, transposed back: the barrier stops XLA from folding that transpose into
+    # the dot (the folded bfloat16 form fails at run time: "Unsupported element type").
+    transposed = jnp.matmul(_transposed_copy(g), x, preferred_element_type=jnp.float32)
+    return jax.lax.optimization_barrier(transposed).T
 
 
 @_folded_weight_gradient.def_vmap
@@ -109,4 +143,38 @@ def _dense_bwd(compute_dtype, residuals, g):
 
 dense.defvjp(_dense_fwd, _dense_bwd)
 
-__all__ = ["dense", "weight_gradient"]
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def batched_matmul(a, b, compute_dtype=jnp.float32):
+    """a (H, Q, N) @ b (H, N, D) -> (H, Q, D) float32 per leading index (e.g. attention
+    weights times values per head), operands cast to `compute_dtype`, float32 accumulation.
+
+    Reverse rule: da = g @ b^T and db = (g^T @ a)^T, each a row-major library dot (g^T a
+    transposed copy of the small cotangent); autodiff's db = a^T g would convert the large
+    `a` to float32 for XLA's own dot in bfloat16 mode. No weights are shared, so vmap
+    batches it like any matmul."""
+    return _batched_forward(a, b, compute_dtype)[0]
+
+
+def _batched_forward(a, b, compute_dtype):
+    ac, bc = a.astype(compute_dtype), b.astype(compute_dtype)
+    return jnp.matmul(ac, bc, preferred_element_type=jnp.float32), (ac, bc)
+
+
+def _batched_fwd(a, b, compute_dtype):
+    out, (ac, bc) = _batched_forward(a, b, compute_dtype)
+    return out, (ac, bc, jnp.zeros((0,), a.dtype), jnp.zeros((0,), b.dtype))
+
+
+def _batched_bwd(compute_dtype, residuals, g):
+    ac, bc, a_dtype, b_dtype = residuals
+    gc = g.astype(compute_dtype)
+    grad_a = jnp.einsum("hqd,hnd->hqn", gc, bc, preferred_element_type=jnp.float32)
+    grad_b_t = jnp.matmul(_transposed_copy(gc), ac, preferred_element_type=jnp.float32)
+    grad_b = jnp.swapaxes(jax.lax.optimization_barrier(grad_b_t), -1, -2)
+    return grad_a.astype(a_dtype.dtype), grad_b.astype(b_dtype.dtype)
+
+
+batched_matmul.defvjp(_batched_fwd, _batched_bwd)
+
+__all__ = ["batched_matmul", "dense", "weight_gradient"]

@@ -3,13 +3,15 @@ batching a model meets (shared weight, per-element weight, nested vmap, lax.scan
 weight gradient of a shared weight is one folded contraction, not one dot per sample."""
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dtpp_jax.model.dense_grad import dense, weight_gradient
+from dtpp_jax.model.dense_grad import batched_matmul, dense, weight_gradient
 
 
 def _data(seed=0, batch=(3,), rows=5, k=4, n=6):
@@ -148,3 +150,66 @@ def test_gradient_of_a_gradient():
 
     got, want = jax.grad(grad_norm(dense))(w), jax.grad(grad_norm(jnp.matmul))(w)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)
+
+
+def _bf16(a):
+    return jnp.asarray(a, jnp.bfloat16)
+
+
+@pytest.mark.parametrize("rows,k,n", [(48, 8, 24), (48, 24, 8), (48, 16, 16), (7, 8, 24),
+                                      (5 * 9, 24, 8)])
+def test_bfloat16_weight_gradient_equals_float32_contraction(rows, k, n):
+    """Both layouts of the bfloat16 path (narrower operand transposed: x when K <= N, g when
+    K > N), a prime row count (plain transpose) and an odd one (factor 3), under vmap: the
+    contraction of the same bfloat16 values accumulated in float32."""
+    rng = np.random.default_rng(rows + k + n)
+    x = _bf16(rng.normal(size=(3, rows, k)))
+    g = _bf16(rng.normal(size=(3, rows, n)))
+    w = jnp.zeros((k, n), jnp.float32)
+    got = jax.jit(jax.vmap(weight_gradient, in_axes=(0, 0, None), out_axes=None))(x, g, w)
+    want = jnp.einsum("brk,brn->kn", x.astype(jnp.float32), g.astype(jnp.float32))
+    assert got.shape == (k, n) and got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's rewrite of the dot")
+@pytest.mark.parametrize("k,n", [(16, 64), (64, 16)])
+def test_bfloat16_weight_gradient_operands_stay_bfloat16(k, n):
+    """The reason for _transposed_copy: the compiled gradient converts neither (rows, K) nor
+    (rows, N) operand to float32 (XLA's fold of a plain transpose into the dot does)."""
+    rows = 256
+    x, g = _bf16(np.ones((rows, k))), _bf16(np.ones((rows, n)))
+    text = jax.jit(weight_gradient).lower(x, g, jnp.zeros((k, n))).compile().as_text()
+    upcasts = re.findall(r"= f32\[(\d+),(\d+)\]\S* (?:convert|fusion)\(", text)
+    assert not [s for s in upcasts if int(s[0]) * int(s[1]) >= rows * min(k, n)], upcasts
+
+
+def _heads_data(seed=3, batch=2, heads=3, q=10, n=6, d=4):
+    rng = np.random.default_rng(seed)
+    a = jnp.asarray(rng.normal(size=(batch, heads, q, n)), jnp.float32)
+    b = jnp.asarray(rng.normal(size=(batch, heads, n, d)), jnp.float32)
+    target = jnp.asarray(rng.normal(size=(batch, heads, q, d)), jnp.float32)
+    return a, b, target
+
+
+@pytest.mark.parametrize("cdt,tol", [(jnp.float32, 1e-5), (jnp.bfloat16, 3e-2)])
+def test_batched_matmul_gradients_equal_autodiff_under_vmap(cdt, tol):
+    """The per-head mix of the decoder's scene attention: forward and both gradients equal
+    autodiff of the plain matmul (on the same compute-dtype operands), vmapped over scenes."""
+    a, b, target = _heads_data()
+
+    def loss(mm):
+        return lambda a, b: jnp.sum(jax.vmap(lambda ai, bi, ti: jnp.sum(
+            jnp.tanh(mm(ai, bi)) * ti))(a, b, target))
+
+    plain = lambda x, y: jnp.matmul(x.astype(cdt), y.astype(cdt),  # noqa: E731
+                                    preferred_element_type=jnp.float32)
+    mine = lambda x, y: batched_matmul(x, y, cdt)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.vmap(mine)(a, b)),
+                               np.asarray(jax.vmap(plain)(a, b)), rtol=1e-6, atol=1e-6)
+    got = jax.jit(jax.grad(loss(mine), argnums=(0, 1)))(a, b)
+    want = jax.grad(loss(plain), argnums=(0, 1))(a, b)
+    for g, e in zip(got, want):
+        assert g.shape == e.shape and g.dtype == jnp.float32
+        scale = float(jnp.max(jnp.abs(e)))
+        np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=tol)
