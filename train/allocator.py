@@ -26,8 +26,14 @@ LIBRARY_PATTERNS = (
     "/usr/local/lib/libtcmalloc_minimal.so.4",
     "/usr/local/lib/libtcmalloc.so.4",
 )
-# tcmalloc reports every allocation above 1 GiB on stderr by default; training makes many.
-_QUIET = {"TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD": str(1 << 40)}
+# tcmalloc settings of the re-executed command (the caller's environment overrides them):
+# - it reports every allocation above 1 GiB on stderr by default; training makes many;
+# - it returns freed pages to the OS over time, and on the 2-core VM the pages of later calls
+#   then fault in again: with the training and evaluation steps alternating, some bf16 steps
+#   took 7-12 s instead of 3.3-3.6 s; never releasing (rate 0) removed those after the first
+#   call (the process keeps its peak, 9-13 GiB for the reference size).
+TCMALLOC_SETTINGS = {"TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD": str(1 << 40),
+                     "TCMALLOC_RELEASE_RATE": "0"}
 
 
 def find_tcmalloc(patterns: Sequence[str] = LIBRARY_PATTERNS) -> str | None:
@@ -66,7 +72,7 @@ def reexec_plan(environ: Mapping[str, str], argv: Sequence[str], executable: str
     if (choice == "system" or library is None or "libtcmalloc" in preloaded
             or environ.get(_REEXECUTED)):
         return None
-    env = dict(environ, **_QUIET)
+    env = {**TCMALLOC_SETTINGS, **environ}
     env["LD_PRELOAD"] = f"{library}:{preloaded}" if preloaded else library
     env[_REEXECUTED] = "1"
     return [executable, *argv[1:]], env

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from train.allocator import _REEXECUTED, SWITCH, find_tcmalloc, loaded_allocator, reexec_plan
+from train.allocator import (_REEXECUTED, SWITCH, TCMALLOC_SETTINGS, find_tcmalloc,
+                             loaded_allocator, reexec_plan)
 
 ROOT = Path(__file__).resolve().parents[2]
 LIB = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
@@ -21,6 +22,14 @@ def test_reexec_preloads_the_library_and_keeps_the_command():
     assert env["LD_PRELOAD"] == LIB and env["PATH"] == "/bin"
     # the child must not try again
     assert reexec_plan(env, ARGV, "/abs/venv/bin/python", LIB) is None
+
+
+def test_tcmalloc_settings_are_defaults_the_caller_can_override():
+    _, env = reexec_plan({}, ARGV, "py", LIB)
+    assert env["TCMALLOC_RELEASE_RATE"] == "0"  # freed pages stay for the next step
+    assert all(env[k] == v for k, v in TCMALLOC_SETTINGS.items())
+    _, env = reexec_plan({"TCMALLOC_RELEASE_RATE": "2"}, ARGV, "py", LIB)
+    assert env["TCMALLOC_RELEASE_RATE"] == "2"
 
 
 def test_an_existing_preload_is_kept_after_tcmalloc():
