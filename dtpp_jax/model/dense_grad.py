@@ -31,6 +31,12 @@ import jax.numpy as jnp
 from jax import custom_batching
 
 
+def accumulation_dtype(dtype):
+    """The matmul accumulation dtype for operands of `dtype`: float32, or float64 for float64
+    operands (gradient checks with jax_enable_x64)."""
+    return jnp.promote_types(dtype, jnp.float32)
+
+
 def _folded(x):
     """(..., F) -> (rows, F): every leading axis becomes a row."""
     return jnp.reshape(x, (-1, x.shape[-1]))
@@ -55,7 +61,8 @@ def _transposed_copy(a):
     dimension), and its matmul library (YNNPACK) takes only row-major operands, so such a dot
     is run by XLA itself in float32 (bfloat16 operands converted). Through a reshape to
     (..., p, R / p, F) the transpose stays a separate copy and the dot stays in the library,
-    in the compute dtype. Rows with no factor p (a prime R) fall back to the plain transpose."""
+    in the compute dtype. A row count with no factor below 16 falls back to the plain
+    transpose."""
     *lead, rows, features = a.shape
     p = next((p for p in range(2, 16) if rows % p == 0), None)
     if p is None or rows < 2 * p:
@@ -73,7 +80,7 @@ def _folded_weight_gradient(x, g, weight):
     if x.dtype != jnp.bfloat16 or g.dtype != jnp.bfloat16:
         # float32: XLA's own dot takes the transposed operand directly, faster than a copy
         # plus the library's dot (reference-size training step 5.2 vs 5.9 s).
-        return jnp.matmul(x.T, g, preferred_element_type=jnp.float32)
+        return jnp.matmul(x.T, g, preferred_element_type=accumulation_dtype(x.dtype))
     # Transpose the narrower operand (fewer bytes to copy). (Splitting the long contraction
     # into row chunks, one batched dot and a sum, made the training step 19 % slower.)
     if x.shape[1] <= g.shape[1]:
@@ -92,7 +99,7 @@ def _weight_gradient_vmap(axis_size, in_batched, x, g, weight):
     if weight_batched:  # one gradient per element of the axis
         per_element = jnp.einsum("brk,brn->bkn", jnp.reshape(x, (axis_size, -1, x.shape[-1])),
                                  jnp.reshape(g, (axis_size, -1, g.shape[-1])),
-                                 preferred_element_type=jnp.float32)
+                                 preferred_element_type=accumulation_dtype(x.dtype))
         return per_element, True
     # A shared weight: the axis is just more rows. Calling the function again lets an
     # enclosing vmap fold its own axis the same way.
@@ -107,8 +114,9 @@ def _weight_gradient_bwd(residuals, cotangent):
     # d(x^T g) = dx^T g + x^T dg: the cotangent (K, N) maps back row by row.
     x, g, weight = residuals
     c = cotangent.astype(x.dtype)
-    grad_x = jnp.matmul(g, c.T, preferred_element_type=jnp.float32).astype(x.dtype)
-    grad_g = jnp.matmul(x, c, preferred_element_type=jnp.float32).astype(g.dtype)
+    acc = accumulation_dtype(x.dtype)
+    grad_x = jnp.matmul(g, c.T, preferred_element_type=acc).astype(x.dtype)
+    grad_g = jnp.matmul(x, c, preferred_element_type=acc).astype(g.dtype)
     return grad_x, grad_g, jnp.zeros_like(weight)
 
 
@@ -123,11 +131,13 @@ def dense(x, weight, compute_dtype=jnp.float32):
 
 
 def _forward(x, weight, compute_dtype):
+    """x @ weight (any matmul ranks) on compute-dtype operands -> (f32 output, operands)."""
     xc, wc = x.astype(compute_dtype), weight.astype(compute_dtype)
-    return jnp.matmul(xc, wc, preferred_element_type=jnp.float32), (xc, wc)
+    return jnp.matmul(xc, wc, preferred_element_type=accumulation_dtype(xc.dtype)), (xc, wc)
 
 
-def _dense_fwd(x, weight, compute_dtype):
+def _matmul_fwd(x, weight, compute_dtype):
+    """Forward rule of dense and batched_matmul: the output and the compute-dtype operands."""
     out, (xc, wc) = _forward(x, weight, compute_dtype)
     # Empty arrays carry the input dtypes (residuals must be arrays).
     return out, (xc, wc, jnp.zeros((0,), x.dtype), jnp.zeros((0,), weight.dtype))
@@ -136,12 +146,12 @@ def _dense_fwd(x, weight, compute_dtype):
 def _dense_bwd(compute_dtype, residuals, g):
     xc, wc, x_dtype, weight_dtype = residuals
     gc = g.astype(compute_dtype)
-    grad_x = jnp.matmul(gc, wc.T, preferred_element_type=jnp.float32)
+    grad_x = jnp.matmul(gc, wc.T, preferred_element_type=accumulation_dtype(gc.dtype))
     grad_w = weight_gradient(xc, gc, wc)
     return grad_x.astype(x_dtype.dtype), grad_w.astype(weight_dtype.dtype)
 
 
-dense.defvjp(_dense_fwd, _dense_bwd)
+dense.defvjp(_matmul_fwd, _dense_bwd)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -149,32 +159,23 @@ def batched_matmul(a, b, compute_dtype=jnp.float32):
     """a (H, Q, N) @ b (H, N, D) -> (H, Q, D) float32 per leading index (e.g. attention
     weights times values per head), operands cast to `compute_dtype`, float32 accumulation.
 
-    Reverse rule: da = g @ b^T and db = (g^T @ a)^T, each a row-major library dot (g^T a
-    transposed copy of the small cotangent); autodiff's db = a^T g would convert the large
-    `a` to float32 for XLA's own dot in bfloat16 mode. No weights are shared, so vmap
-    batches it like any matmul."""
-    return _batched_forward(a, b, compute_dtype)[0]
-
-
-def _batched_forward(a, b, compute_dtype):
-    ac, bc = a.astype(compute_dtype), b.astype(compute_dtype)
-    return jnp.matmul(ac, bc, preferred_element_type=jnp.float32), (ac, bc)
-
-
-def _batched_fwd(a, b, compute_dtype):
-    out, (ac, bc) = _batched_forward(a, b, compute_dtype)
-    return out, (ac, bc, jnp.zeros((0,), a.dtype), jnp.zeros((0,), b.dtype))
+    For bfloat16 (the decoder uses it only then). Reverse rule: da = g @ b^T and
+    db = (g^T @ a)^T, each a row-major library dot, g^T being a transposed copy of the small
+    cotangent; autodiff's db = a^T g would convert the large `a` to float32 for XLA's own dot.
+    No weights are shared, so vmap batches it like any matmul."""
+    return _forward(a, b, compute_dtype)[0]
 
 
 def _batched_bwd(compute_dtype, residuals, g):
     ac, bc, a_dtype, b_dtype = residuals
     gc = g.astype(compute_dtype)
-    grad_a = jnp.einsum("hqd,hnd->hqn", gc, bc, preferred_element_type=jnp.float32)
-    grad_b_t = jnp.matmul(_transposed_copy(gc), ac, preferred_element_type=jnp.float32)
+    acc = accumulation_dtype(gc.dtype)
+    grad_a = jnp.einsum("hqd,hnd->hqn", gc, bc, preferred_element_type=acc)
+    grad_b_t = jnp.matmul(_transposed_copy(gc), ac, preferred_element_type=acc)
     grad_b = jnp.swapaxes(jax.lax.optimization_barrier(grad_b_t), -1, -2)
     return grad_a.astype(a_dtype.dtype), grad_b.astype(b_dtype.dtype)
 
 
-batched_matmul.defvjp(_batched_fwd, _batched_bwd)
+batched_matmul.defvjp(_matmul_fwd, _batched_bwd)
 
-__all__ = ["batched_matmul", "dense", "weight_gradient"]
+__all__ = ["accumulation_dtype", "batched_matmul", "dense", "weight_gradient"]

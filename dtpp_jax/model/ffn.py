@@ -3,11 +3,11 @@
 Why: the FFN's (rows, ff) hidden tensors are the largest activations of the training step
 (38400 x 1024 per stage-2 block at batch 16), and the step is bound by memory traffic.
 Autodiff of the layer-by-layer form keeps the GELU output in float32, reads it again for the
-dropout, and rebuilds GELU's derivative from several saved tensors. This rule saves only the
-pre-activation z (float32) and the dropped-out hidden tensor in the compute dtype (what the
-second matmul reads anyway), recomputes the dropout mask from its hash (dtpp_jax.model.dropout)
-and computes dz = dh * mask / (1 - rate) * GELU'(z) in one pass. The matmuls and their
-weight gradients are dense_grad's (compute-dtype operands, float32 accumulation).
+dropout, and rebuilds GELU's derivative from several saved tensors. This rule saves the
+compute-dtype input, the pre-activation z (float32) and the dropped-out hidden tensor in the
+compute dtype (what the second matmul reads anyway), recomputes the dropout mask from its
+hash (dtpp_jax.model.dropout) and computes dz = dh * mask / (1 - rate) * GELU'(z) in one
+pass. The weight gradients are dense_grad's (compute-dtype operands, float32 accumulation).
 
 Reverse mode only, like dense_grad.dense.
 """
@@ -19,11 +19,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtpp_jax.model.dense_grad import weight_gradient
+from dtpp_jax.model.dense_grad import accumulation_dtype, weight_gradient
 from dtpp_jax.model.dropout import keep_mask
 
-_INV_SQRT2 = np.float32(1.0 / np.sqrt(2.0))
-_INV_SQRT_2PI = np.float32(1.0 / np.sqrt(2.0 * np.pi))
+# Python floats (weakly typed): float32 stays float32, float64 gradient checks stay exact.
+_INV_SQRT2 = float(1.0 / np.sqrt(2.0))
+_INV_SQRT_2PI = float(1.0 / np.sqrt(2.0 * np.pi))
+
+
+def _normal_cdf(x):
+    return 0.5 + 0.5 * jax.lax.erf(x * _INV_SQRT2)
 
 
 def gelu(x):
@@ -32,57 +37,58 @@ def gelu(x):
     (jax.nn.gelu's erfc form is more accurate for x < -4, where GELU is below 1e-4 in
     magnitude; both are within 1.1e-6 absolute of the exact value. XLA:CPU splits the erfc
     form into three memory passes: on 38400 x 1024 float32 it took 128 ms, this 81 ms.)"""
-    return x * (0.5 + 0.5 * jax.lax.erf(x * _INV_SQRT2))
+    return x * _normal_cdf(x)
 
 
 def gelu_derivative(x):
     """d GELU / dx = Phi(x) + x phi(x) (standard normal CDF and density), elementwise."""
-    return (0.5 + 0.5 * jax.lax.erf(x * _INV_SQRT2)) + x * (_INV_SQRT_2PI
-                                                            * jnp.exp(-0.5 * x * x))
+    return _normal_cdf(x) + x * (_INV_SQRT_2PI * jnp.exp(-0.5 * x * x))
 
 
 def _bias(v, ndim):
     return jnp.reshape(v, (1,) * (ndim - 1) + (-1,))
 
 
+def _matmul(a, b):
+    return jnp.matmul(a, b, preferred_element_type=accumulation_dtype(a.dtype))
+
+
 def _rows_sum(x):
-    """Sum over every leading axis: (..., F) -> (F,) float32."""
-    return jnp.sum(jnp.reshape(x, (-1, x.shape[-1])), axis=0,
-                   dtype=jnp.promote_types(x.dtype, jnp.float32))
+    """Sum over every leading axis: (..., F) -> (F,) in the accumulation dtype."""
+    return jnp.sum(jnp.reshape(x, (-1, x.shape[-1])), axis=0, dtype=accumulation_dtype(x.dtype))
+
+
+def _drop(t, words, rate):
+    """Inverted dropout of t with the hashed mask of its shape (scaled in t's dtype)."""
+    if rate == 0.0:
+        return t
+    keep = keep_mask(t.shape, words, rate)
+    return jnp.where(keep, t * (1.0 / (1.0 - rate)), jnp.zeros((), t.dtype))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7))
 def feed_forward(x, w1, b1, w2, b2, words, rate: float, compute_dtype):
     """dropout(GELU(x @ w1 + b1)) @ w2 + b2.
 
-    x (..., D); w1 (D, F), b1 (F,), w2 (F, D), b2 (D,) float32; words (2,) uint32 dropout
-    seed words (dtpp_jax.model.dropout; ignored when rate == 0); compute_dtype float32 or
-    bfloat16 (matmul operands; accumulation and GELU in float32). -> (..., D) float32 (float64 for float64 inputs and compute dtype).
+    x (..., D); w1 (D, F), b1 (F,), w2 (F, D), b2 (D,); words (2,) uint32 dropout seed
+    words (dtpp_jax.model.dropout; ignored when rate == 0); rate in [0, 1); compute_dtype
+    float32 or bfloat16 (matmul operands; accumulation and GELU in float32; float64 operands
+    accumulate in float64). -> (..., D) float32. Gradients come back in the inputs' dtypes.
     """
     return _forward(x, w1, b1, w2, b2, words, rate, compute_dtype)[0]
 
 
-def _hidden(z, words, rate, compute_dtype):
-    """Dropped-out GELU(z) in the compute dtype (scaled in float32, see dropout.dropout)."""
-    h = gelu(z)
-    if rate > 0.0:
-        keep = keep_mask(z.shape, words, rate)
-        h = jnp.where(keep, h * np.float32(1.0 / (1.0 - rate)), np.float32(0.0))
-    return h.astype(compute_dtype)
-
-
-def _matmul(a, b):
-    """a @ b accumulated in float32 (float64 for float64 operands, e.g. in gradient checks)."""
-    return jnp.matmul(a, b, preferred_element_type=jnp.promote_types(a.dtype, jnp.float32))
-
-
 def _forward(x, w1, b1, w2, b2, words, rate, compute_dtype):
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"dropout rate {rate} not in [0, 1)")
     xc, w1c, w2c = (a.astype(compute_dtype) for a in (x, w1, w2))
     z = _matmul(xc, w1c) + _bias(b1, x.ndim)
-    hidden = _hidden(z, words, rate, compute_dtype)
+    # Scaled in float32 (1 / 0.9 rounds to 1.109 in bfloat16), then cast.
+    hidden = _drop(gelu(z), words, rate).astype(compute_dtype)
     y = _matmul(hidden, w2c) + _bias(b2, x.ndim)
-    # Empty arrays carry x's dtype and the words (residuals must be arrays).
-    return y, (xc, z, hidden, w1c, w2c, words, jnp.zeros((0,), x.dtype))
+    # Empty arrays carry the input and parameter dtypes (residuals must be arrays).
+    dtypes = tuple(jnp.zeros((0,), a.dtype) for a in (x, w1, b1, w2, b2))
+    return y, (xc, z, hidden, w1c, w2c, words, dtypes)
 
 
 def _feed_forward_fwd(x, w1, b1, w2, b2, words, rate, compute_dtype):
@@ -90,20 +96,16 @@ def _feed_forward_fwd(x, w1, b1, w2, b2, words, rate, compute_dtype):
 
 
 def _feed_forward_bwd(rate, compute_dtype, residuals, g):
-    xc, z, hidden, w1c, w2c, words, x_dtype = residuals
+    xc, z, hidden, w1c, w2c, words, dtypes = residuals
     gc = g.astype(compute_dtype)
-    d_hidden = _matmul(gc, w2c.T)
-    if rate > 0.0:
-        keep = keep_mask(z.shape, words, rate)
-        d_hidden = jnp.where(keep, d_hidden * np.float32(1.0 / (1.0 - rate)), np.float32(0.0))
+    d_hidden = _drop(_matmul(gc, w2c.T), words, rate)
     # The barrier keeps XLA from sharing erf(z) with the forward pass: shared, it is
     # materialised as one more (rows, ff) float32 tensor; recomputed, it fuses into each pass.
     dzc = (d_hidden * gelu_derivative(jax.lax.optimization_barrier(z))).astype(compute_dtype)
-    dx = _matmul(dzc, w1c.T).astype(x_dtype.dtype)
-    dw1 = weight_gradient(xc, dzc, w1c)
-    dw2 = weight_gradient(hidden, gc, w2c)
+    grads = (_matmul(dzc, w1c.T), weight_gradient(xc, dzc, w1c), _rows_sum(dzc),
+             weight_gradient(hidden, gc, w2c), _rows_sum(g))
     zero_words = np.zeros(words.shape, dtype=jax.dtypes.float0)
-    return dx, dw1, _rows_sum(dzc), dw2, _rows_sum(g), zero_words
+    return (*(grad.astype(d.dtype) for grad, d in zip(grads, dtypes)), zero_words)
 
 
 feed_forward.defvjp(_feed_forward_fwd, _feed_forward_bwd)

@@ -156,20 +156,35 @@ def _bf16(a):
     return jnp.asarray(a, jnp.bfloat16)
 
 
-@pytest.mark.parametrize("rows,k,n", [(48, 8, 24), (48, 24, 8), (48, 16, 16), (7, 8, 24),
-                                      (5 * 9, 24, 8)])
-def test_bfloat16_weight_gradient_equals_float32_contraction(rows, k, n):
+@pytest.mark.parametrize("batch,rows,k,n", [(3, 16, 8, 24), (3, 16, 24, 8), (3, 16, 16, 16),
+                                            (3, 15, 24, 8), (1, 17 * 19, 8, 24),
+                                            (1, 17 * 19, 24, 8)])
+def test_bfloat16_weight_gradient_equals_float32_contraction(batch, rows, k, n):
     """Both layouts of the bfloat16 path (narrower operand transposed: x when K <= N, g when
-    K > N), a prime row count (plain transpose) and an odd one (factor 3), under vmap: the
-    contraction of the same bfloat16 values accumulated in float32."""
+    K > N), under vmap (the batch folds into the rows: 48 and 45 rows) and unbatched with a
+    row count without a factor below 16 (323: the plain-transpose fallback): the contraction
+    of the same bfloat16 values accumulated in float32."""
     rng = np.random.default_rng(rows + k + n)
-    x = _bf16(rng.normal(size=(3, rows, k)))
-    g = _bf16(rng.normal(size=(3, rows, n)))
+    x = _bf16(rng.normal(size=(batch, rows, k)))
+    g = _bf16(rng.normal(size=(batch, rows, n)))
     w = jnp.zeros((k, n), jnp.float32)
-    got = jax.jit(jax.vmap(weight_gradient, in_axes=(0, 0, None), out_axes=None))(x, g, w)
+    if batch == 1:
+        got = jax.jit(weight_gradient)(x[0], g[0], w)
+    else:
+        got = jax.jit(jax.vmap(weight_gradient, in_axes=(0, 0, None), out_axes=None))(x, g, w)
     want = jnp.einsum("brk,brn->kn", x.astype(jnp.float32), g.astype(jnp.float32))
     assert got.shape == (k, n) and got.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-4)
+
+
+def test_float64_gradients_stay_float64():
+    """With jax_enable_x64, float64 operands accumulate and return in float64."""
+    with jax.enable_x64(True):
+        x, w, target = (jnp.asarray(a, jnp.float64) for a in _data())
+        loss = lambda x, w: jnp.sum(jax.vmap(lambda xi, ti: _loss(  # noqa: E731
+            lambda a, b: dense(a, b, jnp.float64), xi, w, ti))(x, target))
+        gx, gw = jax.grad(loss, argnums=(0, 1))(x, w)
+        assert gx.dtype == gw.dtype == jnp.float64
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's rewrite of the dot")

@@ -76,7 +76,8 @@ def test_gradients_equal_autodiff_of_plain_layers(rate, dtype, tol):
 
 
 def test_gradient_matches_central_differences():
-    """Directional derivative along a random direction of every float input, in float64."""
+    """Directional derivative along a random direction of every float input, all in float64
+    (operands, accumulation and gradients)."""
     with jax.enable_x64(True):
         x, target, words = _batch(batch=2, rows=(3,))
         floats = tuple(jnp.asarray(a, jnp.float64) for a in (x,) + _params())
@@ -85,12 +86,19 @@ def test_gradient_matches_central_differences():
         rng = np.random.default_rng(7)
         dirs = tuple(jnp.asarray(rng.normal(size=a.shape)) for a in floats)
         grads = jax.grad(loss, (0, 1, 2, 3, 4))(*floats, words, target)
+        assert all(g.dtype == jnp.float64 for g in grads), [g.dtype for g in grads]
         analytic = sum(float(jnp.sum(g * d)) for g, d in zip(grads, dirs))
         eps = 1e-5
         shifted = lambda s: float(loss(*(a + s * d for a, d in zip(floats, dirs)),  # noqa: E731
                                        words, target))
         numeric = (shifted(eps) - shifted(-eps)) / (2 * eps)
-    assert abs(analytic - numeric) <= 1e-6 * max(1.0, abs(numeric))
+    assert abs(analytic - numeric) <= 1e-8 * max(1.0, abs(numeric))
+
+
+def test_rate_outside_unit_interval_is_refused():
+    x, _, words = _batch()
+    with pytest.raises(ValueError, match="rate"):
+        feed_forward(x[0], *_params(), words[0], -0.1, jnp.float32)
 
 
 def test_gelu_derivative_equals_autodiff():

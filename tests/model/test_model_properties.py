@@ -143,6 +143,35 @@ def test_factorised_scene_attention_equals_softmax():
                                rtol=1e-5, atol=1e-6)
 
 
+def test_bfloat16_scene_mix_equals_einsum_form():
+    """The bfloat16 value mix of training (dense_grad.batched_matmul, row-major backward dots):
+    forward and gradients equal the plain bfloat16 einsum's under vmap over scenes."""
+    rng = np.random.default_rng(4)
+    probs = jnp.asarray(rng.random((2, 2, 3, 4, 2, 11)), jnp.float32)  # (B, H, A, M, n, N)
+    values = jnp.asarray(rng.normal(size=(2, 11, 2, 8)), jnp.float32)  # (B, N, H, dh)
+    target = jnp.asarray(rng.normal(size=(2, 3, 4, 2, 2, 8)), jnp.float32)
+
+    def einsum_mix(p, v):
+        h, a, m, n, k = p.shape
+        mixed = jnp.einsum("hqk,hkd->qhd", jnp.reshape(p, (h, a * m * n, k)).astype(jnp.bfloat16),
+                           jnp.transpose(v, (1, 0, 2)).astype(jnp.bfloat16),
+                           preferred_element_type=jnp.float32)
+        return jnp.reshape(mixed, (a, m, n, h, v.shape[-1]))
+
+    def loss(mix):
+        return lambda p, v: jnp.sum(jnp.tanh(jax.vmap(mix)(p, v)) * target)
+
+    ours = lambda p, v: scene_attention_mix(p, v, jnp.bfloat16)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.vmap(ours)(probs, values)),
+                               np.asarray(jax.vmap(einsum_mix)(probs, values)), rtol=1e-5,
+                               atol=1e-5)
+    got = jax.grad(loss(ours), argnums=(0, 1))(probs, values)
+    want = jax.grad(loss(einsum_mix), argnums=(0, 1))(probs, values)
+    for g, e in zip(got, want):
+        scale = float(jnp.max(jnp.abs(e)))
+        np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=2e-2)
+
+
 def test_vmap_over_scenes_equals_each_alone(setups):
     cfg, params, forward = setups[False]
     (s0, t0, v0), (s1, t1, v1) = inputs(10), inputs(11, invalid=(0, 2))
