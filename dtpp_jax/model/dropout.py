@@ -61,6 +61,12 @@ def dropout(x, words, rate: float):
     return jnp.where(keep, scaled, jnp.zeros((), x.dtype))
 
 
+def dropout_words(module: nn.Module):
+    """(2,) uint32 seed words for `dropout`, drawn from the module's 'dropout' rng stream
+    (flax folds the module path in, so call sites differ)."""
+    return jax.random.bits(module.make_rng("dropout"), (2,), jnp.uint32)
+
+
 class Dropout(nn.Module):
     """Drop-in for flax's nn.Dropout (same call): __call__(x, deterministic) -> x's shape.
 
@@ -73,8 +79,7 @@ class Dropout(nn.Module):
     def __call__(self, x, deterministic: bool = True):
         if deterministic or self.rate == 0.0:
             return x
-        words = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
-        return dropout(x, words, self.rate)
+        return dropout(x, dropout_words(self), self.rate)
 
 
-__all__ = ["Dropout", "dropout", "keep_mask"]
+__all__ = ["Dropout", "dropout", "dropout_words", "keep_mask"]

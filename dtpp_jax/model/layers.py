@@ -14,6 +14,7 @@ import numpy as np
 from flax import linen as nn
 
 from dtpp_jax.model.dense_grad import dense
+from dtpp_jax.model.dropout import dropout_words
 from dtpp_jax.model.ffn import feed_forward, gelu
 
 LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
@@ -172,6 +173,5 @@ class FeedForward(nn.Module):
         w1, b1 = LinearParams(self.ff_dim, name="linear_in")(dim)
         w2, b2 = LinearParams(dim, name="linear_out")(self.ff_dim)
         rate = 0.0 if deterministic else self.dropout
-        words = (jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32) if rate > 0.0
-                 else jnp.zeros((2,), jnp.uint32))
+        words = dropout_words(self) if rate > 0.0 else jnp.zeros((2,), jnp.uint32)
         return feed_forward(x, w1, b1, w2, b2, words, rate, dtype_of(self.compute_dtype))
