@@ -49,17 +49,15 @@ def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, m
 def scene_attention_mix(probs, values, compute_dtype=jnp.float32):
     """probs (H, A, M, n, N) x values (N, H, dh) -> (A, M, n, H, dh)."""
     heads, agents, branches, steps, keys = probs.shape
+    flat = jnp.reshape(probs, (heads, agents * branches * steps, keys))
+    by_head = jnp.transpose(values, (1, 0, 2))  # (H, N, dh)
     if compute_dtype == jnp.bfloat16:
         # Canonical dots for the bfloat16 matmul library, forward and backward (see
         # dense_grad.batched_matmul); the einsum's are XLA's own float32 dots on converted
         # copies of the (H, A*M*n, N) weights.
-        mixed = batched_matmul(jnp.reshape(probs, (heads, agents * branches * steps, keys)),
-                               jnp.transpose(values, (1, 0, 2)), compute_dtype)
-        mixed = jnp.transpose(mixed, (1, 0, 2))
+        mixed = jnp.transpose(batched_matmul(flat, by_head, compute_dtype), (1, 0, 2))
     else:
-        mixed = einsum("hqk,hkd->qhd", jnp.reshape(probs, (heads, agents * branches * steps,
-                                                          keys)),
-                       jnp.transpose(values, (1, 0, 2)), compute_dtype)
+        mixed = einsum("hqk,hkd->qhd", flat, by_head, compute_dtype)
     return jnp.reshape(mixed, (agents, branches, steps, heads, values.shape[-1]))
 
 

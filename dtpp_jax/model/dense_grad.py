@@ -37,6 +37,11 @@ def accumulation_dtype(dtype):
     return jnp.promote_types(dtype, jnp.float32)
 
 
+def accumulated_matmul(a, b):
+    """a @ b (jnp.matmul ranks) accumulated and returned in accumulation_dtype(a.dtype)."""
+    return jnp.matmul(a, b, preferred_element_type=accumulation_dtype(a.dtype))
+
+
 def _folded(x):
     """(..., F) -> (rows, F): every leading axis becomes a row."""
     return jnp.reshape(x, (-1, x.shape[-1]))
@@ -80,14 +85,14 @@ def _folded_weight_gradient(x, g, weight):
     if x.dtype != jnp.bfloat16 or g.dtype != jnp.bfloat16:
         # float32: XLA's own dot takes the transposed operand directly, faster than a copy
         # plus the library's dot (reference-size training step 5.2 vs 5.9 s).
-        return jnp.matmul(x.T, g, preferred_element_type=accumulation_dtype(x.dtype))
+        return accumulated_matmul(x.T, g)
     # Transpose the narrower operand (fewer bytes to copy). (Splitting the long contraction
     # into row chunks, one batched dot and a sum, made the training step 19 % slower.)
     if x.shape[1] <= g.shape[1]:
-        return jnp.matmul(_transposed_copy(x), g, preferred_element_type=jnp.float32)
+        return accumulated_matmul(_transposed_copy(x), g)
     # dW^T = g^T x, transposed back: the barrier stops XLA from folding that transpose into
     # the dot (the folded bfloat16 form fails at run time: "Unsupported element type").
-    transposed = jnp.matmul(_transposed_copy(g), x, preferred_element_type=jnp.float32)
+    transposed = accumulated_matmul(_transposed_copy(g), x)
     return jax.lax.optimization_barrier(transposed).T
 
 
@@ -114,9 +119,8 @@ def _weight_gradient_bwd(residuals, cotangent):
     # d(x^T g) = dx^T g + x^T dg: the cotangent (K, N) maps back row by row.
     x, g, weight = residuals
     c = cotangent.astype(x.dtype)
-    acc = accumulation_dtype(x.dtype)
-    grad_x = jnp.matmul(g, c.T, preferred_element_type=acc).astype(x.dtype)
-    grad_g = jnp.matmul(x, c, preferred_element_type=acc).astype(g.dtype)
+    grad_x = accumulated_matmul(g, c.T).astype(x.dtype)
+    grad_g = accumulated_matmul(x, c).astype(g.dtype)
     return grad_x, grad_g, jnp.zeros_like(weight)
 
 
@@ -133,7 +137,7 @@ def dense(x, weight, compute_dtype=jnp.float32):
 def _forward(x, weight, compute_dtype):
     """x @ weight (any matmul ranks) on compute-dtype operands -> (f32 output, operands)."""
     xc, wc = x.astype(compute_dtype), weight.astype(compute_dtype)
-    return jnp.matmul(xc, wc, preferred_element_type=accumulation_dtype(xc.dtype)), (xc, wc)
+    return accumulated_matmul(xc, wc), (xc, wc)
 
 
 def _matmul_fwd(x, weight, compute_dtype):
@@ -146,7 +150,7 @@ def _matmul_fwd(x, weight, compute_dtype):
 def _dense_bwd(compute_dtype, residuals, g):
     xc, wc, x_dtype, weight_dtype = residuals
     gc = g.astype(compute_dtype)
-    grad_x = jnp.matmul(gc, wc.T, preferred_element_type=accumulation_dtype(gc.dtype))
+    grad_x = accumulated_matmul(gc, wc.T)
     grad_w = weight_gradient(xc, gc, wc)
     return grad_x.astype(x_dtype.dtype), grad_w.astype(weight_dtype.dtype)
 
@@ -169,13 +173,14 @@ def batched_matmul(a, b, compute_dtype=jnp.float32):
 def _batched_bwd(compute_dtype, residuals, g):
     ac, bc, a_dtype, b_dtype = residuals
     gc = g.astype(compute_dtype)
-    acc = accumulation_dtype(gc.dtype)
-    grad_a = jnp.einsum("hqd,hnd->hqn", gc, bc, preferred_element_type=acc)
-    grad_b_t = jnp.matmul(_transposed_copy(gc), ac, preferred_element_type=acc)
+    grad_a = jnp.einsum("hqd,hnd->hqn", gc, bc,
+                        preferred_element_type=accumulation_dtype(gc.dtype))
+    grad_b_t = accumulated_matmul(_transposed_copy(gc), ac)
     grad_b = jnp.swapaxes(jax.lax.optimization_barrier(grad_b_t), -1, -2)
     return grad_a.astype(a_dtype.dtype), grad_b.astype(b_dtype.dtype)
 
 
 batched_matmul.defvjp(_matmul_fwd, _batched_bwd)
 
-__all__ = ["accumulation_dtype", "batched_matmul", "dense", "weight_gradient"]
+__all__ = ["accumulated_matmul", "accumulation_dtype", "batched_matmul", "dense",
+           "weight_gradient"]

@@ -56,8 +56,9 @@ def dropout(x, words, rate: float):
     if rate == 0.0:
         return x
     keep = keep_mask(x.shape, words, rate)
-    # Scale in float32 (1 / 0.9 rounds to 1.109 in bfloat16), then back to x's dtype.
-    scaled = (x.astype(jnp.float32) * np.float32(1.0 / (1.0 - rate))).astype(x.dtype)
+    # Scale in float32 or wider (1 / 0.9 rounds to 1.109 in bfloat16), then back to x's dtype.
+    wide = jnp.promote_types(x.dtype, jnp.float32)
+    scaled = (x.astype(wide) * np.asarray(1.0 / (1.0 - rate), wide)).astype(x.dtype)
     return jnp.where(keep, scaled, jnp.zeros((), x.dtype))
 
 

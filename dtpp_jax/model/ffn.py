@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtpp_jax.model.dense_grad import accumulation_dtype, weight_gradient
-from dtpp_jax.model.dropout import keep_mask
+from dtpp_jax.model.dense_grad import accumulated_matmul, accumulation_dtype, weight_gradient
+from dtpp_jax.model.dropout import dropout
 
 # Python floats (weakly typed): float32 stays float32, float64 gradient checks stay exact.
 _INV_SQRT2 = float(1.0 / np.sqrt(2.0))
@@ -49,21 +49,9 @@ def _bias(v, ndim):
     return jnp.reshape(v, (1,) * (ndim - 1) + (-1,))
 
 
-def _matmul(a, b):
-    return jnp.matmul(a, b, preferred_element_type=accumulation_dtype(a.dtype))
-
-
 def _rows_sum(x):
     """Sum over every leading axis: (..., F) -> (F,) in the accumulation dtype."""
     return jnp.sum(jnp.reshape(x, (-1, x.shape[-1])), axis=0, dtype=accumulation_dtype(x.dtype))
-
-
-def _drop(t, words, rate):
-    """Inverted dropout of t with the hashed mask of its shape (scaled in t's dtype)."""
-    if rate == 0.0:
-        return t
-    keep = keep_mask(t.shape, words, rate)
-    return jnp.where(keep, t * (1.0 / (1.0 - rate)), jnp.zeros((), t.dtype))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7))
@@ -82,10 +70,10 @@ def _forward(x, w1, b1, w2, b2, words, rate, compute_dtype):
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"dropout rate {rate} not in [0, 1)")
     xc, w1c, w2c = (a.astype(compute_dtype) for a in (x, w1, w2))
-    z = _matmul(xc, w1c) + _bias(b1, x.ndim)
-    # Scaled in float32 (1 / 0.9 rounds to 1.109 in bfloat16), then cast.
-    hidden = _drop(gelu(z), words, rate).astype(compute_dtype)
-    y = _matmul(hidden, w2c) + _bias(b2, x.ndim)
+    z = accumulated_matmul(xc, w1c) + _bias(b1, x.ndim)
+    # dropout scales in float32 (1 / 0.9 rounds to 1.109 in bfloat16); the cast follows.
+    hidden = dropout(gelu(z), words, rate).astype(compute_dtype)
+    y = accumulated_matmul(hidden, w2c) + _bias(b2, x.ndim)
     # Empty arrays carry the input and parameter dtypes (residuals must be arrays).
     dtypes = tuple(jnp.zeros((0,), a.dtype) for a in (x, w1, b1, w2, b2))
     return y, (xc, z, hidden, w1c, w2c, words, dtypes)
@@ -98,11 +86,11 @@ def _feed_forward_fwd(x, w1, b1, w2, b2, words, rate, compute_dtype):
 def _feed_forward_bwd(rate, compute_dtype, residuals, g):
     xc, z, hidden, w1c, w2c, words, dtypes = residuals
     gc = g.astype(compute_dtype)
-    d_hidden = _drop(_matmul(gc, w2c.T), words, rate)
+    d_hidden = dropout(accumulated_matmul(gc, w2c.T), words, rate)
     # The barrier keeps XLA from sharing erf(z) with the forward pass: shared, it is
     # materialised as one more (rows, ff) float32 tensor; recomputed, it fuses into each pass.
     dzc = (d_hidden * gelu_derivative(jax.lax.optimization_barrier(z))).astype(compute_dtype)
-    grads = (_matmul(dzc, w1c.T), weight_gradient(xc, dzc, w1c), _rows_sum(dzc),
+    grads = (accumulated_matmul(dzc, w1c.T), weight_gradient(xc, dzc, w1c), _rows_sum(dzc),
              weight_gradient(hidden, gc, w2c), _rows_sum(g))
     zero_words = np.zeros(words.shape, dtype=jax.dtypes.float0)
     return (*(grad.astype(d.dtype) for grad, d in zip(grads, dtypes)), zero_words)
