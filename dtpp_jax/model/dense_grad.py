@@ -95,21 +95,34 @@ def kept_transpose(a, perm):
     return jnp.reshape(jnp.transpose(split, expanded), tuple(a.shape[j] for j in perm))
 
 
+def _rows_transposed(a):
+    """a (..., F) -> (F, rows), every leading axis a row, as a kept copy (see kept_transpose).
+
+    For three or more axes the leading axis is kept as is and only the middle ones merged,
+    (d0, rest, F) -> (F, d0, rest): XLA:CPU's loop emitter is ~10x slower on a transpose
+    whose input reshape both merges and splits axes (e.g. (16, 10, 30, 8, 256) seen as
+    (2, 19200, 256): 78-89 ms against 8-12 ms on one core for 19.6 MB), which folding first
+    and then splitting the rows produced."""
+    if a.ndim <= 2:
+        return _transposed_copy(_folded(a))
+    by_lead = jnp.reshape(a, (a.shape[0], -1, a.shape[-1]))
+    return jnp.reshape(jnp.transpose(by_lead, (2, 0, 1)), (a.shape[-1], -1))
+
+
 @custom_batching.custom_vmap
 def _folded_weight_gradient(x, g, weight):
     del weight
-    x, g = _folded(x), _folded(g)
     if x.dtype != jnp.bfloat16 or g.dtype != jnp.bfloat16:
         # float32: XLA's own dot takes the transposed operand directly, faster than a copy
         # plus the library's dot (reference-size training step 5.2 vs 5.9 s).
-        return accumulated_matmul(x.T, g)
+        return accumulated_matmul(_folded(x).T, _folded(g))
     # Transpose the narrower operand (fewer bytes to copy). (Splitting the long contraction
     # into row chunks, one batched dot and a sum, made the training step 19 % slower.)
-    if x.shape[1] <= g.shape[1]:
-        return accumulated_matmul(_transposed_copy(x), g)
+    if x.shape[-1] <= g.shape[-1]:
+        return accumulated_matmul(_rows_transposed(x), _folded(g))
     # dW^T = g^T x, transposed back: the barrier stops XLA from folding that transpose into
     # the dot (the folded bfloat16 form fails at run time: "Unsupported element type").
-    transposed = accumulated_matmul(_transposed_copy(g), x)
+    transposed = accumulated_matmul(_rows_transposed(g), _folded(x))
     return jax.lax.optimization_barrier(transposed).T
 
 

@@ -300,3 +300,65 @@ def test_bfloat16_attention_matmul_equals_einsum(spec):
     for g, e in zip(got, want):
         scale = float(jnp.max(jnp.abs(e)))
         np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=3e-2)
+
+
+def _split_and_merged(src, dst):
+    """Whether the reshape src -> dst (dims tuples) both splits an axis and merges axes."""
+    def merges_only(a, b):  # every dim of b a product of consecutive dims of a
+        i = 0
+        for d in b:
+            p = 1
+            while p < d and i < len(a):
+                p *= a[i]
+                i += 1
+            if p != d:
+                return False
+        return True
+    src, dst = [d for d in src if d != 1], [d for d in dst if d != 1]
+    return not merges_only(src, dst) and not merges_only(dst, src)
+
+
+def _parameter_reshapes(text):
+    """(parameter dims, bitcast dims) for every bitcast of a fused computation's parameter."""
+    params = {name: tuple(int(d) for d in dims.split(",") if d)
+              for name, dims in re.findall(r"%(param_[\w.\-]+) = \w+\[([\d,]*)\]", text)}
+    return [(params[src], tuple(int(d) for d in dims.split(",") if d))
+            for dims, src in re.findall(r"= \w+\[([\d,]*)\]\S* bitcast\(%(param_[\w.\-]+)\)", text)
+            if src in params]
+
+
+def test_split_and_merged_helper():
+    assert _split_and_merged((16, 10, 30, 8, 256), (2, 19200, 256))
+    assert not _split_and_merged((16, 10, 30, 8, 256), (16, 2400, 256))
+    assert not _split_and_merged((38400, 256), (2, 19200, 256))
+    assert not _split_and_merged((1, 4, 6), (24,))
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's loop emitter")
+@pytest.mark.parametrize("k,n", [(16, 64), (64, 16)])
+def test_bfloat16_weight_gradient_copy_reads_its_input_by_merging_axes(k, n):
+    """The reason for _rows_transposed: under vmap the transposed copy of the weight
+    gradient reads the (batch, ..., F) operand through a reshape that only merges axes.
+    Folding all rows first and then splitting them, (4, 5, 6, F) read as (2, 60, F), made
+    XLA:CPU's loop emitter ~10x slower on that copy (the reference training step had 1.2 s
+    of such copies on one core)."""
+    rng = np.random.default_rng(4)
+    x, g = _bf16(rng.normal(size=(4, 5, 6, k))), _bf16(rng.normal(size=(4, 5, 6, n)))
+    fn = jax.vmap(weight_gradient, in_axes=(0, 0, None), out_axes=None)
+    text = jax.jit(fn).lower(x, g, jnp.zeros((k, n))).compile().as_text()
+    reshapes = _parameter_reshapes(text)
+    assert reshapes and not [r for r in reshapes if _split_and_merged(*r)], reshapes
+    want = jnp.einsum("abck,abcn->kn", x.astype(jnp.float32), g.astype(jnp.float32))
+    np.testing.assert_allclose(np.asarray(jax.jit(fn)(x, g, jnp.zeros((k, n)))),
+                               np.asarray(want), rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(3, 4, 5, 8), (1, 6, 8), (8,)])
+def test_bfloat16_weight_gradient_of_many_axes_equals_contraction(shape):
+    """Unbatched inputs with several leading axes (and a vector): the sum over all of them."""
+    rng = np.random.default_rng(len(shape))
+    x = _bf16(rng.normal(size=shape))
+    g = _bf16(rng.normal(size=shape[:-1] + (24,)))
+    got = jax.jit(weight_gradient)(x, g, jnp.zeros((8, 24)))
+    xf, gf = (jnp.reshape(a.astype(jnp.float32), (-1, a.shape[-1])) for a in (x, g))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(xf.T @ gf), rtol=1e-5, atol=1e-4)
