@@ -115,8 +115,9 @@ class SplitQueryLinear(nn.Module):
         return matmul(agent, kernel, cdt), add_last(matmul(tree, kernel, cdt), bias)
 
 
-# attend(q_agent (A, H, dh), q_tree (M, n, H, dh), keys, values, dropout, deterministic)
-#   -> (A, M, n, H, dh); `dropout` maps attention weights to dropped-out weights.
+# attend(q_agent (A, H, dh), q_tree (M, n, H, dh), keys, values, weights_dropout,
+#   deterministic) -> (A, M, n, H, dh); `weights_dropout` is the block's Dropout module for
+#   the attention weights (called on them, or its words() used by a kernel that drops them).
 AttendFn = Callable[..., jax.Array]
 
 
@@ -146,8 +147,7 @@ class CrossAttentionBlock(nn.Module):
         keys = split_heads(Linear(dim, cdt, name="key")(memory), self.num_heads)
         values = split_heads(Linear(dim, cdt, name="value")(memory), self.num_heads)
         weights_dropout = Dropout(self.dropout)
-        mixed = merge_heads(attend(q_agent, q_tree, keys, values,
-                                   lambda p: weights_dropout(p, deterministic=deterministic),
+        mixed = merge_heads(attend(q_agent, q_tree, keys, values, weights_dropout,
                                    deterministic))
         attended = LayerNorm(name="norm_1")(Linear(dim, cdt, name="out")(mixed))
         ff = FeedForward(self.ff_dim, self.dropout, cdt, name="ffn")(attended, deterministic)

@@ -19,6 +19,7 @@ from flax import linen as nn
 from dtpp_jax.config import ModelConfig
 from dtpp_jax.model.attention import CrossAttentionBlock, SelfAttentionLayer, masked_softmax
 from dtpp_jax.model.dense_grad import batched_matmul, kept_transpose
+from dtpp_jax.model.dropped_attention import dropped_scene_attention
 from dtpp_jax.model.layers import MLP, dtype_of, einsum, normal_init
 
 
@@ -30,6 +31,14 @@ def time_token_count(steps: int, *, cfg: ModelConfig) -> int:
     return steps // cfg.steps_per_token
 
 
+def scene_attention_logits(q_agent, q_tree, keys, compute_dtype=jnp.float32):
+    """The two parts of the scene attention's logits: q_agent (A, H, dh), q_tree (M, n, H, dh),
+    keys (N, H, dh) -> agent part (H, A, N), tree part (H, M, n, N) float32; the logits of
+    query (a, m, t) are their sum."""
+    return (einsum("ahd,khd->hak", q_agent, keys, compute_dtype),
+            einsum("mnhd,khd->hmnk", q_tree, keys, compute_dtype))
+
+
 def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, mask_value,
                           compute_dtype=jnp.float32):
     """Weights of every (agent, branch, time) query over the scene tokens, heads first.
@@ -39,8 +48,7 @@ def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, m
     tokens if its branch is valid; invalid branches get uniform weights.
     Returns (H, A, M, n, N) float32 (heads first, so the value mix is one batched matmul).
     """
-    agent_logits = einsum("ahd,khd->hak", q_agent, keys, compute_dtype)
-    tree_logits = einsum("mnhd,khd->hmnk", q_tree, keys, compute_dtype)
+    agent_logits, tree_logits = scene_attention_logits(q_agent, q_tree, keys, compute_dtype)
     logits = agent_logits[:, :, None, None] + tree_logits[:, None]
     mask = branch_valid[None, None, :, None, None] & scene_valid[None, None, None, None, :]
     return masked_softmax(logits, mask, mask_value)
@@ -171,25 +179,26 @@ class Decoder(nn.Module):
             return CrossAttentionBlock(c.num_heads, c.ff_dim, c.dropout, c.compute_dtype,
                                        name=name)
 
-        def attend_scene(qa, qt, k, v, dropout, deterministic):
-            if deterministic or not c.attention_dropout:
+        def attend_scene(qa, qt, k, v, weights_dropout, deterministic):
+            if deterministic or not c.attention_dropout or weights_dropout.rate == 0.0:
                 # The factorised form never builds the (A, M, n, H, N) weights; dropout on
                 # those weights needs them, so training uses it only without weight dropout.
                 return factorised_scene_attention(qa, qt, k, v, scene_valid=scene_valid,
                                                   branch_valid=branch_valid, compute_dtype=cdt)
-            probs = scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
-                                          branch_valid=branch_valid, mask_value=c.mask_value,
-                                          compute_dtype=cdt)
-            return scene_attention_mix(dropout(probs), v, cdt)
+            agent_logits, tree_logits = scene_attention_logits(qa, qt, k, compute_dtype=cdt)
+            return dropped_scene_attention(
+                agent_logits, tree_logits, v, scene_valid, branch_valid, weights_dropout.words(),
+                rate=weights_dropout.rate, mask_value=c.mask_value, compute_dtype=cdt)
 
         def attend_ego_from(first_step):
             per_branch = jax.vmap(lambda qa, qt, k, ok: branch_causal_probs(
                 qa, qt, k, ok, mask_value=c.mask_value, compute_dtype=cdt,
                 first_step=first_step), in_axes=(None, 0, 0, 0))
 
-            def attend_ego(qa, qt, k, v, dropout, deterministic):
+            def attend_ego(qa, qt, k, v, weights_dropout, deterministic):
                 probs = per_branch(qa, qt, k, branch_valid)  # (M, A, n_q, H, n)
-                probs = dropout(probs) if c.attention_dropout else probs
+                if c.attention_dropout:
+                    probs = weights_dropout(probs, deterministic=deterministic)
                 return einsum("mathj,mjhd->amthd", probs, v, cdt)
 
             return attend_ego

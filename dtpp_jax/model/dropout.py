@@ -82,5 +82,10 @@ class Dropout(nn.Module):
             return x
         return dropout(x, dropout_words(self), self.rate)
 
+    def words(self):
+        """The (2,) uint32 seed words the first call would use, for a kernel that applies
+        `dropout` (the same mask) itself."""
+        return dropout_words(self)
+
 
 __all__ = ["Dropout", "dropout", "dropout_words", "keep_mask"]

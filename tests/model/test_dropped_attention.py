@@ -1,0 +1,120 @@
+"""dropped_scene_attention: the same output as the plain composition (probs -> dropout ->
+mix) and, through its hand-written reverse rule, the same gradients as autodiff of it, under
+vmap with per-sample dropout words, with invalid scene tokens and branches."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dtpp_jax.model.decoder import (scene_attention_logits, scene_attention_mix,
+                                    scene_attention_probs)
+from dtpp_jax.model.dropout import dropout
+from dtpp_jax.model.dropped_attention import dropped_scene_attention
+
+RATE = 0.3
+
+
+def _inputs(seed=0, batch=3, agents=4, branches=5, steps=3, keys=11, heads=2, dh=4):
+    rng = np.random.default_rng(seed)
+    f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)  # noqa: E731
+    scene_valid = jnp.asarray(rng.random((batch, keys)) > 0.3).at[:, 0].set(True)
+    branch_valid = jnp.asarray(rng.random((batch, branches)) > 0.3).at[:, 0].set(False)
+    words = jnp.asarray(rng.integers(0, 2**32, size=(batch, 2)), jnp.uint32)
+    return (f(batch, agents, heads, dh), f(batch, branches, steps, heads, dh),
+            f(batch, keys, heads, dh), f(batch, keys, heads, dh), scene_valid, branch_valid,
+            words, f(batch, agents, branches, steps, heads, dh))
+
+
+def _plain(cdt):
+    def attend(qa, qt, k, v, scene_valid, branch_valid, words):
+        probs = scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
+                                      branch_valid=branch_valid, mask_value=-1e9,
+                                      compute_dtype=cdt)
+        return scene_attention_mix(dropout(probs, words, RATE), v, cdt)
+    return attend
+
+
+def _fused(cdt):
+    def attend(qa, qt, k, v, scene_valid, branch_valid, words):
+        la, lt = scene_attention_logits(qa, qt, k, cdt)
+        return dropped_scene_attention(la, lt, v, scene_valid, branch_valid, words, rate=RATE,
+                                       mask_value=-1e9, compute_dtype=cdt)
+    return attend
+
+
+def _loss(attend):
+    def loss(qa, qt, k, v, scene_valid, branch_valid, words, target):
+        out = jax.vmap(attend)(qa, qt, k, v, scene_valid, branch_valid, words)
+        return jnp.sum(jnp.tanh(out) * target)  # tanh: the cotangent depends on the output
+    return loss
+
+
+@pytest.mark.parametrize("cdt,tol", [(jnp.float32, 2e-5), (jnp.bfloat16, 2e-2)])
+def test_output_and_gradients_equal_autodiff_of_the_plain_form(cdt, tol):
+    args = _inputs()
+    out = jax.vmap(_fused(cdt))(*args[:7])
+    want = jax.vmap(_plain(cdt))(*args[:7])
+    np.testing.assert_allclose(np.asarray(out), np.asarray(want), rtol=1e-5, atol=1e-5)
+    got = jax.jit(jax.grad(_loss(_fused(cdt)), argnums=(0, 1, 2, 3)))(*args)
+    ref = jax.grad(_loss(_plain(cdt)), argnums=(0, 1, 2, 3))(*args)
+    for name, g, e in zip(("q_agent", "q_tree", "keys", "values"), got, ref):
+        scale = float(jnp.max(jnp.abs(e)))
+        assert scale > 0, name
+        np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=tol,
+                                   err_msg=name)
+
+
+def test_dropout_changes_the_output_and_words_matter():
+    """Not a silent no-op: other words give another mask, rate 0 equals the plain softmax."""
+    qa, qt, k, v, sv, bv, words, _ = _inputs(seed=1)
+    attend = jax.vmap(_fused(jnp.float32))
+    a = attend(qa, qt, k, v, sv, bv, words)
+    b = attend(qa, qt, k, v, sv, bv, words + 1)
+    assert float(jnp.max(jnp.abs(a - b))) > 1e-3
+
+    def no_dropout(qa, qt, k, v, sv, bv, w):
+        la, lt = scene_attention_logits(qa, qt, k)
+        return dropped_scene_attention(la, lt, v, sv, bv, w, rate=0.0, mask_value=-1e9)
+
+    def softmax_mix(qa, qt, k, v, sv, bv, w):
+        return scene_attention_mix(scene_attention_probs(qa, qt, k, scene_valid=sv,
+                                                         branch_valid=bv, mask_value=-1e9), v)
+    np.testing.assert_allclose(np.asarray(jax.vmap(no_dropout)(qa, qt, k, v, sv, bv, words)),
+                               np.asarray(jax.vmap(softmax_mix)(qa, qt, k, v, sv, bv, words)),
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_central_differences_in_float64():
+    """The reverse rule against central differences of the function itself (float64)."""
+    with jax.enable_x64(True):
+        qa, qt, k, v, sv, bv, words, target = _inputs(seed=2, batch=1)
+        la, lt = (x.astype(jnp.float64) for x in scene_attention_logits(qa[0], qt[0], k[0]))
+        vv, tt = v[0].astype(jnp.float64), target[0].astype(jnp.float64)
+
+        def f(la, lt, vv):
+            out = dropped_scene_attention(la, lt, vv, sv[0], bv[0], words[0], rate=RATE,
+                                          mask_value=-1e9, compute_dtype=jnp.float64)
+            return jnp.sum(jnp.tanh(out) * tt)
+
+        grads = jax.grad(f, argnums=(0, 1, 2))(la, lt, vv)
+        rng = np.random.default_rng(5)
+        for i, x in enumerate((la, lt, vv)):
+            direction = jnp.asarray(rng.normal(size=x.shape))
+            args = [la, lt, vv]
+            eps = 1e-6
+            plus = list(args)
+            plus[i] = x + eps * direction
+            minus = list(args)
+            minus[i] = x - eps * direction
+            numeric = (f(*plus) - f(*minus)) / (2 * eps)
+            analytic = jnp.sum(grads[i] * direction)
+            np.testing.assert_allclose(float(analytic), float(numeric), rtol=1e-6, atol=1e-9)
+
+
+def test_bad_rate_is_refused():
+    qa, qt, k, v, sv, bv, words, _ = _inputs(batch=1)
+    la, lt = scene_attention_logits(qa[0], qt[0], k[0])
+    with pytest.raises(ValueError, match="rate"):
+        dropped_scene_attention(la, lt, v[0], sv[0], bv[0], words[0], rate=1.0, mask_value=-1e9)
