@@ -182,7 +182,8 @@ class Decoder(nn.Module):
         def attend_scene(qa, qt, k, v, weights_dropout, deterministic):
             if deterministic or not c.attention_dropout or weights_dropout.rate == 0.0:
                 # The factorised form never builds the (A, M, n, H, N) weights; dropout on
-                # those weights needs them, so training uses it only without weight dropout.
+                # them needs them once (built from the same factorisation, with its own
+                # reverse rule: dropped_attention).
                 return factorised_scene_attention(qa, qt, k, v, scene_valid=scene_valid,
                                                   branch_valid=branch_valid, compute_dtype=cdt)
             agent_logits, tree_logits = scene_attention_logits(qa, qt, k, compute_dtype=cdt)

@@ -118,3 +118,32 @@ def test_bad_rate_is_refused():
     la, lt = scene_attention_logits(qa[0], qt[0], k[0])
     with pytest.raises(ValueError, match="rate"):
         dropped_scene_attention(la, lt, v[0], sv[0], bv[0], words[0], rate=1.0, mask_value=-1e9)
+
+
+def test_peaked_logits_equal_the_masked_softmax():
+    """The factorised stabiliser (each part's own max) is exact for peaked rows too: logits
+    with a spread of ~+-40 per part, and rows whose two parts peak at different keys."""
+    rng = np.random.default_rng(7)
+    heads, agents, branches, steps, keys = 2, 3, 4, 2, 9
+    la = jnp.asarray(rng.normal(size=(heads, agents, keys)) * 12, jnp.float32)
+    lt = jnp.asarray(rng.normal(size=(heads, branches, steps, keys)) * 12, jnp.float32)
+    la = la.at[:, :, 0].add(40.0)
+    lt = lt.at[:, :, :, 1].add(40.0)
+    v = jnp.asarray(rng.normal(size=(keys, heads, 4)), jnp.float32)
+    sv = jnp.ones((keys,), bool).at[3].set(False)
+    bv = jnp.ones((branches,), bool).at[2].set(False)
+    words = jnp.asarray([5, 6], jnp.uint32)
+    got = dropped_scene_attention(la, lt, v, sv, bv, words, rate=RATE, mask_value=-1e9)
+    probs = jax.nn.softmax(jnp.where(bv[None, None, :, None, None] & sv[None, None, None, None],
+                                     la[:, :, None, None] + lt[:, None], -1e9), axis=-1)
+    want = scene_attention_mix(dropout(probs, words, RATE), v)
+    assert bool(jnp.all(jnp.isfinite(got)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
+def test_a_soft_mask_value_is_refused():
+    """Masked keys get weight exactly 0, which a mask value like -5 would not give."""
+    qa, qt, k, v, sv, bv, words, _ = _inputs(batch=1)
+    la, lt = scene_attention_logits(qa[0], qt[0], k[0])
+    with pytest.raises(ValueError, match="mask_value"):
+        dropped_scene_attention(la, lt, v[0], sv[0], bv[0], words[0], rate=0.1, mask_value=-5.0)
