@@ -47,6 +47,8 @@ def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, m
     two parts' logits (the query projection is linear). A query attends to valid scene
     tokens if its branch is valid; invalid branches get uniform weights.
     Returns (H, A, M, n, N) float32 (heads first, so the value mix is one batched matmul).
+    With scene_attention_mix, the plain form that the model's two kernels
+    (factorised_scene_attention, dropped_attention.dropped_scene_attention) are tested against.
     """
     agent_logits, tree_logits = scene_attention_logits(q_agent, q_tree, keys, compute_dtype)
     logits = agent_logits[:, :, None, None] + tree_logits[:, None]
