@@ -19,8 +19,9 @@ jax.custom_vjp.
 Measured on the 2-core CPU, gradient of a vmapped FFN (16 x 2400 rows, 256 -> 1024 -> 256):
 float32 2.54 -> 1.04 s, bfloat16 2.44 -> 0.72 s against autodiff. In bfloat16 the weight
 gradient's dot runs in the matmul library on an explicit transposed copy of its narrower
-operand (`_transposed_copy`): the reference-size bfloat16 training step 3.85 -> 3.38 s
-(in-process A/B, batch 16).
+operand (`_rows_transposed`): the reference-size bfloat16 training step 3.85 -> 3.38 s
+(in-process A/B, batch 16), and 3.83 -> 3.62 s more once that copy read its (batch, ...)
+operand through a merge-only reshape.
 """
 from __future__ import annotations
 
