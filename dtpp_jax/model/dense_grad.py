@@ -194,11 +194,13 @@ def batched_matmul(a, b, compute_dtype=jnp.float32):
     """a (H, Q, N) @ b (H, N, D) -> (H, Q, D) float32 per leading index (e.g. attention
     weights times values per head), operands cast to `compute_dtype`, float32 accumulation.
 
-    For bfloat16 (the decoder and encoder attention use it only then). Reverse rule:
+    For bfloat16 (the encoder attention and decoder.scene_attention_mix use it only then;
+    training's scene attention is dropped_attention, with its own reverse rule). Reverse rule:
     da = g @ b^T and db = (g^T @ a)^T, g^T being a transposed copy of the small cotangent;
-    autodiff's db = a^T g would convert the large `a` to float32 for XLA's own dot. (In the
-    decoder's value mix XLA still runs da in float32: its g arrives transposed; a kept copy of
-    the mix's output fixes that but did not speed up the training step.)
+    autodiff's db = a^T g would convert the large `a` to float32 for XLA's own dot. (In
+    scene_attention_mix XLA still runs da in float32: its g arrives transposed; a kept copy of
+    the mix's output fixes that but did not speed up the training step when the training step
+    used the mix.)
     No weights are shared, so vmap batches it like any matmul."""
     return _forward(a, b, compute_dtype)[0]
 
