@@ -2,18 +2,22 @@
 
     python -m bench.bench_train [--configs reference,cpu] [--dtypes float32,bfloat16]
                                 [--batch 16] [--xla default,individual_dot]
-                                [--set model.attention_dropout=false] [--rounds 3] [--out FILE]
+                                [--set model.attention_dropout=false] [--devices 1,2]
+                                [--rounds 3] [--out FILE]
 
 The batch is the shared nuPlan samples repeated to B when present (../shared/data/
 nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
 dtpp_jax.training.step.make_train_step with dtpp_jax.training.optim.make_optimizer, jitted
-(no donation), each step fed the previous step's params and state. Reports the median over
-repeats after warm-up, samples/s, compile time, the step's FLOPs (XLA cost analysis) and
-GFLOP/s beside the machine's matmul peak measured in the same run, and memory: the step's
-argument/output/temporary buffers (XLA memory analysis) and the process's peak RSS (which
-grows over the run: each config's figure includes the ones before). After the sweep,
---rounds R times every variant's step again, in turn, R times ("interleaved_step": medians
-and per-round ratios to the first variant, which the VM's drifts reach alike; 0 skips it). Prints JSON.
+(no donation), each step fed the previous step's params and state; --devices N (> 1) splits
+the CPU into N XLA devices (train.xla_options.set_cpu_devices) and also times the step
+data-parallel over them, as train.train --cpu-devices N runs it ("devices" in each run).
+Reports the median over repeats after warm-up, samples/s, compile time, the step's FLOPs
+(XLA cost analysis) and GFLOP/s beside the machine's matmul peak measured in the same run,
+and memory: the step's argument/output/temporary buffers (XLA memory analysis; one device's
+for a data-parallel step) and the process's peak RSS (which grows over the run: each
+config's figure includes the ones before). After the sweep, --rounds R times every
+variant's step again, in turn, R times ("interleaved_step": medians and per-round ratios to
+the first variant, which the VM's drifts reach alike; 0 skips it). Prints JSON.
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from bench.common import (config_sweep, emit, interleaved, print_interleaved,
                           result_header, time_call)
@@ -34,7 +39,7 @@ from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
 from train.allocator import use_tcmalloc
-from train.xla_options import compiler_options
+from train.xla_options import compiler_options, data_parallel_options, set_cpu_devices
 from train.train import parse_overrides
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -54,23 +59,51 @@ def bench_batch(cfg, batch: int):
     return stack(synthetic_batch(0, batch, scene_cfg=cfg.scene)), "synthetic"
 
 
+def jit_step(cfg, optimizer, xla: str, devices: int):
+    """The jitted train step on one device, or data-parallel over the first `devices` ones
+    (batch sharded, parameters replicated, as train.train.compile_step without donation).
+    Returns (jitted step, a function placing (params, opt_state, samples, key) for it)."""
+    step = make_train_step(cfg, optimizer)
+    if devices == 1:
+        return jax.jit(step, compiler_options=compiler_options(xla)), lambda *args: args
+    if len(jax.devices()) < devices:
+        raise SystemExit(f"--devices {devices}: only {len(jax.devices())} devices")
+    mesh = Mesh(np.asarray(jax.devices()[:devices]), ("data",))
+    replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh,
+                                                                             PartitionSpec("data"))
+    options = {**compiler_options(xla), **data_parallel_options(devices)}
+    jitted = jax.jit(step, in_shardings=(replicated, replicated, batched, replicated),
+                     out_shardings=(replicated, replicated, replicated), compiler_options=options)
+
+    def place(params, opt_state, samples, key):
+        return (jax.device_put(params, replicated), jax.device_put(opt_state, replicated),
+                jax.device_put(samples, batched), jax.device_put(key, replicated))
+
+    return jitted, place
+
+
 def step_timing(cfg, batch: int, repeats: int, xla: str, calls: dict | None = None,
-                name: str = "") -> dict:
-    """Compile and time one training step for `cfg` at `batch` samples; registers the warm
-    step as calls[name] when `calls` is given (for bench.common.interleaved)."""
+                name: str = "", devices: int = 1) -> dict:
+    """Compile and time one training step for `cfg` at `batch` samples (on `devices` devices,
+    see jit_step); registers the warm step as calls[name] when `calls` is given (for
+    bench.common.interleaved)."""
+    if batch % devices:
+        raise SystemExit(f"batch {batch} is not divisible by {devices} devices")
     params = model.init_params(jax.random.PRNGKey(0), cfg)
     optimizer = make_optimizer(cfg.optim, steps_per_epoch=1000)
     opt_state = optimizer.init(params)
     samples, source = bench_batch(cfg, batch)
     samples = jax.tree_util.tree_map(jnp.asarray, samples)
-    step = jax.jit(make_train_step(cfg, optimizer), compiler_options=compiler_options(xla))
+    step, place = jit_step(cfg, optimizer, xla, devices)
     key = jax.random.PRNGKey(1)
+    params, opt_state, samples, key = place(params, opt_state, samples, key)
     start = time.perf_counter()
     compiled = step.lower(params, opt_state, samples, key).compile()
     compile_s = time.perf_counter() - start
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    # XLA counts one device's partition of a sharded step: the whole step is N of them.
+    flops = devices * float(cost.get("flops", 0.0)) if cost else 0.0
     state = {"params": params, "opt": opt_state}
 
     def run():
@@ -83,7 +116,8 @@ def step_timing(cfg, batch: int, repeats: int, xla: str, calls: dict | None = No
     loss = float(run())
     if calls is not None:
         calls[name] = run
-    return {"batch": batch, "data": source, "xla": xla, "compile_s": compile_s,
+    return {"batch": batch, "devices": devices, "data": source, "xla": xla,
+            "compile_s": compile_s,
             "gflop_per_step": flops / 1e9,
             "gflops_achieved": flops / (timing["median_ms"] * 1e-3) / 1e9,
             "samples_per_s": batch / (timing["median_ms"] * 1e-3),
@@ -112,21 +146,27 @@ def main(argv=None) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every run, e.g. --set "
                              "model.attention_dropout=false (repeatable)")
+    parser.add_argument("--devices", default="1",
+                        help="comma list of device counts; N > 1 times the step data-parallel "
+                             "over N XLA:CPU devices (the CPU split with jax_num_cpu_devices)")
     parser.add_argument("--rounds", type=int, default=3,
                         help="interleaved rounds of the step over all variants")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     overrides = parse_overrides(args.set)
+    device_counts = [int(n) for n in args.devices.split(",")]
+    set_cpu_devices(max(device_counts))  # before the first JAX computation
     result = result_header()
     calls = {}
     for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
         cfg = replace(cfg, **overrides)
-        run = {"config": name, "compute_dtype": dtype, "overrides": overrides,
-               **step_timing(cfg, args.batch, args.repeats, xla, calls,
-                             f"{name}/{dtype}/{xla}")}
-        result["runs"].append(run)
-        print(f"{name}/{dtype}/{xla}: train step {run['median_ms']:.0f} ms "
-              f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
+        for devices in device_counts:
+            label = f"{name}/{dtype}/{xla}" + (f"/{devices} devices" if devices > 1 else "")
+            run = {"config": name, "compute_dtype": dtype, "overrides": overrides,
+                   **step_timing(cfg, args.batch, args.repeats, xla, calls, label, devices)}
+            result["runs"].append(run)
+            print(f"{label}: train step {run['median_ms']:.0f} ms "
+                  f"({run['gflops_achieved']:.0f} GFLOP/s)", flush=True)
     if args.rounds > 0:
         result["interleaved_step"] = interleaved(calls, rounds=args.rounds, repeats=1)
         print_interleaved(result["interleaved_step"], decimals=0)

@@ -7,7 +7,8 @@ Writes to the workdir: metrics.jsonl (one JSON object per logged step, "split" t
 checkpoints/ (orbax, atomic, with the config and data index), curves.png, and TensorBoard
 event files when tensorboardX is installed. Runs data-parallel over all local devices
 (Mesh + NamedSharding over the batch axis); multi-host when JAX_COORDINATOR_ADDRESS,
-JAX_NUM_PROCESSES and JAX_PROCESS_ID are set (jax.distributed).
+JAX_NUM_PROCESSES and JAX_PROCESS_ID are set (jax.distributed). --cpu-devices N splits one
+CPU into N devices (train.xla_options.set_cpu_devices) so that each core trains a shard.
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_eval_step, make_train_step
 from train import checkpoint
 from train.allocator import use_tcmalloc
+from train.xla_options import data_parallel_options, set_cpu_devices
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -78,7 +80,8 @@ def compile_step(cfg: Config, optimizer, mesh: Mesh):
     batched = NamedSharding(mesh, PartitionSpec("data"))
     step = jax.jit(make_train_step(cfg, optimizer),
                    in_shardings=(replicated, replicated, batched, replicated),
-                   out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1))
+                   out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1),
+                   compiler_options=data_parallel_options(len(mesh.local_devices)))
     evaluate = jax.jit(make_eval_step(cfg), in_shardings=(replicated, batched, replicated),
                        out_shardings=replicated)
     return step, evaluate, batched
@@ -184,6 +187,8 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     # Commit the state to its sharding once, so the first and later calls (which see the
     # step's own outputs) share one compiled program.
     params, opt_state = jax.device_put((state["params"], state["opt_state"]), replicated)
+    print(f"data-parallel over {mesh.size} device(s): {[str(d) for d in mesh.devices.flat]}",
+          flush=True)
     progress = tqdm(total=total_steps, initial=start, desc=f"train {cfg.name}", unit="step")
     step, out_of_time = start, False
     while step < total_steps:
@@ -274,6 +279,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--time-limit", type=float, default=0.0, help="minutes (0 = none)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, e.g. --set optim.batch_size=8 (repeatable)")
+    parser.add_argument("--cpu-devices", type=int, default=1,
+                        help="split the CPU into N XLA devices and train data-parallel over "
+                             "them, one intra-op thread each (the batch size must divide; "
+                             "2 on the 2-core machine: bf16 step x0.92-0.95)")
     return parser.parse_args(argv)
 
 
@@ -295,6 +304,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    set_cpu_devices(args.cpu_devices)  # before the first JAX computation
     enable_compilation_cache()
     cfg = config_from_args(args)
     options = RunOptions(steps=args.steps, eval_every=args.eval_every,

@@ -44,6 +44,35 @@ def compiler_options(name: str) -> dict:
 EVALUATION_PRESET = "individual_dot"
 
 
+# Data parallelism inside one CPU process: `jax_num_cpu_devices` (train.train --cpu-devices,
+# bench.bench_train --devices) splits the host into XLA:CPU devices, and the sharded step then
+# runs one batch shard per device. With the intra-op Eigen pool left on, the two shards of the
+# 2-core machine compete for both threads and the bf16 reference step did not move (2.84 vs
+# 2.91 s, 14 alternating rounds); with each shard on one intra-op thread it took x0.92-0.95
+# of the 1-device step (three in-process A/Bs of 8-14 rounds: 2.99 vs 3.21 s, 3.13 vs 3.34 s,
+# 3.42 vs 3.62 s), f32 x0.98-1.01. One device with the pool off: x1.01.
+def data_parallel_options(num_devices: int) -> dict:
+    """jax.jit compiler_options for a step sharded over `num_devices` devices of this process
+    (a mesh's local devices; other hosts' do not count): on CPU with more than one, every
+    device's shard runs on one intra-op thread ({"xla_cpu_multi_thread_eigen": False});
+    otherwise {}."""
+    if num_devices < 1:
+        raise ValueError(f"num_devices must be >= 1, got {num_devices}")
+    if num_devices == 1 or jax.default_backend() != "cpu":
+        return {}
+    return {"xla_cpu_multi_thread_eigen": False}
+
+
+def set_cpu_devices(count: int) -> None:
+    """Split the host CPU into `count` XLA devices (jax_num_cpu_devices) for data-parallel
+    training in one process. Call before any JAX computation; JAX raises RuntimeError after
+    its backends are initialised. count 1 leaves the default."""
+    if count < 1:
+        raise ValueError(f"--cpu-devices must be >= 1, got {count}")
+    if count > 1:
+        jax.config.update("jax_num_cpu_devices", count)
+
+
 def add_xla_argument(parser, what: str = "the evaluation") -> None:
     """Add `--xla PRESET` (default EVALUATION_PRESET) to an argparse parser."""
     parser.add_argument("--xla", default=EVALUATION_PRESET, choices=sorted(COMPILER_OPTIONS),

@@ -1,4 +1,6 @@
-"""Data parallelism: one step on 2 (host) devices equals one step on 1 device."""
+"""Data parallelism: one step on 2 (host) devices equals one step on 1 device, with the CPU
+split by train.xla_options.set_cpu_devices (train.train --cpu-devices) and compiled as
+train.train.compile_step does (one intra-op thread per device)."""
 import os
 import subprocess
 import sys
@@ -9,6 +11,8 @@ import pytest
 
 SCRIPT = textwrap.dedent("""
     import jax, numpy as np
+    from train.xla_options import set_cpu_devices
+    set_cpu_devices(2)
     from jax.sharding import Mesh
     import configs
     from dtpp_jax import model
@@ -46,8 +50,8 @@ SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_two_device_step_equals_one_device_step(jax_cache):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               DTPP_JAX_CACHE=str(jax_cache))
+    env = dict(os.environ, DTPP_JAX_CACHE=str(jax_cache))
+    env.pop("XLA_FLAGS", None)
     result = subprocess.run([sys.executable, "-c", SCRIPT], cwd=Path(__file__).resolve().parents[2],
                             env=env, capture_output=True, text=True, timeout=1500)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]

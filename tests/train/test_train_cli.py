@@ -81,3 +81,28 @@ def test_checkpoint_of_another_model_shape_is_refused(uninterrupted, tiny_datase
     with pytest.raises(CheckpointMismatchError, match="does not match the model"):
         train_cli.main([*COMMON, "--set", "model.dim=48", "--data", str(tiny_dataset),
                         "--workdir", str(workdir), "--steps", "8", "--resume"])
+
+
+@pytest.mark.slow
+def test_cpu_devices_trains_like_one_device(uninterrupted, tiny_dataset, run_cli, tmp_path):
+    # --cpu-devices 2 splits the CPU before JAX starts and shards each batch over both
+    # devices: the same batches and keys give the 1-device run's losses.
+    result = run_cli("train.train", *COMMON, "--data", tiny_dataset, "--workdir", tmp_path,
+                     "--steps", "3", "--cpu-devices", "2", env={"XLA_FLAGS": ""})
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "data-parallel over 2 device(s)" in result.stdout
+
+    def train_losses(folder):
+        rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+        return {r["step"]: r["loss"] for r in rows if r["split"] == "train"}
+
+    split, single = train_losses(tmp_path), train_losses(uninterrupted)
+    assert sorted(split) == [1, 2, 3]
+    np.testing.assert_allclose([split[s] for s in (1, 2, 3)], [single[s] for s in (1, 2, 3)],
+                               rtol=1e-4)
+
+
+def test_cpu_devices_must_be_positive(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match="--cpu-devices must be >= 1"):
+        train_cli.main(["--config", "tiny", "--data", str(tiny_dataset), "--workdir",
+                        str(tmp_path), "--steps", "1", "--cpu-devices", "0"])

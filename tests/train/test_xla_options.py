@@ -1,7 +1,8 @@
 """The XLA:CPU compiler-option presets (train.xla_options; evaluation and the benchmarks
 compile with them) change speed, not results: plan() compiled under every preset plans as
 the default compilation does, and each preset really reaches the compiler (its program
-differs from the default's)."""
+differs from the default's). The data-parallel options: one intra-op thread per device only
+when a CPU step is sharded, and the CPU split refused once JAX has started."""
 import functools
 
 import jax
@@ -12,7 +13,8 @@ import configs
 from dtpp_jax import model
 from dtpp_jax.data.synthetic import synthetic_sample
 from dtpp_jax.planner.plan import plan
-from train.xla_options import COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options
+from train.xla_options import (COMPILER_OPTIONS, EVALUATION_PRESET, compiler_options,
+                                data_parallel_options, set_cpu_devices)
 
 CFG = configs.load("tiny")
 
@@ -54,3 +56,20 @@ def test_preset_plans_like_the_default_compilation(preset, inputs):
                                ref.tree.second_aux.predictions[valid], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out.tree.second_scores[valid], ref.tree.second_scores[valid],
                                rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU options")
+def test_data_parallel_options_single_thread_per_device_only_when_sharded():
+    assert data_parallel_options(1) == {}
+    assert data_parallel_options(2) == {"xla_cpu_multi_thread_eigen": False}
+    with pytest.raises(ValueError, match="num_devices"):
+        data_parallel_options(0)
+
+
+def test_set_cpu_devices_refuses_bad_counts_and_late_calls():
+    with pytest.raises(ValueError, match="--cpu-devices"):
+        set_cpu_devices(0)
+    set_cpu_devices(1)  # the default: nothing to change, fine at any time
+    jax.devices()  # the backend is up now
+    with pytest.raises(RuntimeError, match="before backends are initialized"):
+        set_cpu_devices(2)
