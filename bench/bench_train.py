@@ -10,7 +10,8 @@ nuplan_dtpp), else B synthetic samples (dtpp_jax.data.synthetic). The step is
 dtpp_jax.training.step.make_train_step with dtpp_jax.training.optim.make_optimizer, jitted
 (no donation), each step fed the previous step's params and state; --devices N (> 1) splits
 the CPU into N XLA devices (train.xla_options.set_cpu_devices) and also times the step
-data-parallel over them, as train.train --cpu-devices N runs it ("devices" in each run).
+data-parallel over them as train.train --cpu-devices N compiles it (train.train.compile_step,
+donated; "devices" in each run).
 Reports the median over repeats after warm-up, samples/s, compile time, the step's FLOPs
 (XLA cost analysis) and GFLOP/s beside the machine's matmul peak measured in the same run,
 and memory: the step's argument/output/temporary buffers (XLA memory analysis; one device's
@@ -39,8 +40,8 @@ from dtpp_jax.scene import stack
 from dtpp_jax.training.optim import make_optimizer
 from dtpp_jax.training.step import make_train_step
 from train.allocator import use_tcmalloc
-from train.xla_options import compiler_options, data_parallel_options, set_cpu_devices
-from train.train import parse_overrides
+from train.train import compile_step, parse_overrides
+from train.xla_options import compiler_options, set_cpu_devices
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -60,26 +61,24 @@ def bench_batch(cfg, batch: int):
 
 
 def jit_step(cfg, optimizer, xla: str, devices: int):
-    """The jitted train step on one device, or data-parallel over the first `devices` ones
-    (batch sharded, parameters replicated, as train.train.compile_step without donation).
-    Returns (jitted step, a function placing (params, opt_state, samples, key) for it)."""
-    step = make_train_step(cfg, optimizer)
+    """The jitted train step on one device (no donation), or as train.train runs it
+    data-parallel over the first `devices` ones (train.train.compile_step: batch sharded,
+    parameters replicated and donated). Returns (jitted step, a function placing (params,
+    opt_state, samples, key) for it)."""
     if devices == 1:
-        return jax.jit(step, compiler_options=compiler_options(xla)), lambda *args: args
+        step = jax.jit(make_train_step(cfg, optimizer), compiler_options=compiler_options(xla))
+        return step, lambda *args: args
     if len(jax.devices()) < devices:
         raise SystemExit(f"--devices {devices}: only {len(jax.devices())} devices")
     mesh = Mesh(np.asarray(jax.devices()[:devices]), ("data",))
-    replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh,
-                                                                             PartitionSpec("data"))
-    options = {**compiler_options(xla), **data_parallel_options(devices)}
-    jitted = jax.jit(step, in_shardings=(replicated, replicated, batched, replicated),
-                     out_shardings=(replicated, replicated, replicated), compiler_options=options)
+    step, _, batched = compile_step(cfg, optimizer, mesh, options=compiler_options(xla))
+    replicated = NamedSharding(mesh, PartitionSpec())
 
     def place(params, opt_state, samples, key):
         return (jax.device_put(params, replicated), jax.device_put(opt_state, replicated),
                 jax.device_put(samples, batched), jax.device_put(key, replicated))
 
-    return jitted, place
+    return step, place
 
 
 def step_timing(cfg, batch: int, repeats: int, xla: str, calls: dict | None = None,

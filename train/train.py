@@ -74,14 +74,17 @@ def data_mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), ("data",))
 
 
-def compile_step(cfg: Config, optimizer, mesh: Mesh):
-    """The jitted, donated, data-parallel train step and an eval step."""
+def compile_step(cfg: Config, optimizer, mesh: Mesh, *, options: dict | None = None):
+    """The jitted, donated, data-parallel train step and an eval step, and the batch
+    sharding. `options`: more jax.jit compiler_options for the train step (beside
+    train.xla_options.data_parallel_options for the mesh's local devices)."""
     replicated = NamedSharding(mesh, PartitionSpec())
     batched = NamedSharding(mesh, PartitionSpec("data"))
     step = jax.jit(make_train_step(cfg, optimizer),
                    in_shardings=(replicated, replicated, batched, replicated),
                    out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1),
-                   compiler_options=data_parallel_options(len(mesh.local_devices)))
+                   compiler_options={**(options or {}),
+                                     **data_parallel_options(len(mesh.local_devices))})
     evaluate = jax.jit(make_eval_step(cfg), in_shardings=(replicated, batched, replicated),
                        out_shardings=replicated)
     return step, evaluate, batched
@@ -282,7 +285,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--cpu-devices", type=int, default=1,
                         help="split the CPU into N XLA devices and train data-parallel over "
                              "them, one intra-op thread each (the batch size must divide; "
-                             "2 on the 2-core machine: bf16 step x0.92-0.95)")
+                             "2 on the 2-core machine: reference bf16 step x0.92-0.97)")
     return parser.parse_args(argv)
 
 

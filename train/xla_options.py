@@ -50,7 +50,8 @@ EVALUATION_PRESET = "individual_dot"
 # 2-core machine compete for both threads and the bf16 reference step did not move (2.84 vs
 # 2.91 s, 14 alternating rounds); with each shard on one intra-op thread it took x0.92-0.95
 # of the 1-device step (three in-process A/Bs of 8-14 rounds: 2.99 vs 3.21 s, 3.13 vs 3.34 s,
-# 3.42 vs 3.62 s), f32 x0.98-1.01. One device with the pool off: x1.01.
+# 3.42 vs 3.62 s; x0.97 in a noisier bench_train run), f32 x0.91-1.01; at the `cpu` size no
+# difference. One device with the pool off: x1.01.
 def data_parallel_options(num_devices: int) -> dict:
     """jax.jit compiler_options for a step sharded over `num_devices` devices of this process
     (a mesh's local devices; other hosts' do not count): on CPU with more than one, every
