@@ -37,8 +37,8 @@ class ModelConfig:
     ff_dim: int = 1024
     dropout: float = 0.1
     # Dropout on the decoder's attention weights (the reference's nn.MultiheadAttention does
-    # it). Off lets training use the factorised scene attention, which never builds the
-    # (A, M, n, H, N) weights (faster on CPU); dropout on the FFN and block outputs stays.
+    # it). Off, dropout on the FFN and block outputs stays; the training step's speed does not
+    # depend on it (the weights are built once either way, see model.dropped_attention).
     attention_dropout: bool = True
     lstm_layers: int = 2
     map_mlp_dims: tuple[int, ...] = (64, 128)  # point MLP hidden widths; last layer is `dim`

@@ -182,16 +182,19 @@ class Decoder(nn.Module):
                                        name=name)
 
         def attend_scene(qa, qt, k, v, weights_dropout, deterministic):
-            if deterministic or not c.attention_dropout or weights_dropout.rate == 0.0:
-                # The factorised form never builds the (A, M, n, H, N) weights; dropout on
-                # them needs them once (built from the same factorisation, with its own
-                # reverse rule: dropped_attention).
+            if deterministic:
+                # The factorised form never builds the (A, M, n, H, N) weights (planning).
                 return factorised_scene_attention(qa, qt, k, v, scene_valid=scene_valid,
                                                   branch_valid=branch_valid, compute_dtype=cdt)
+            # Training builds them once, from the same factorisation, and has a reverse rule
+            # of its own (dropped_attention); with the weights' dropout off it is still the
+            # faster gradient (bf16 reference step: autodiff of the factorised form x1.04).
+            rate = weights_dropout.rate if c.attention_dropout else 0.0
+            words = weights_dropout.words() if rate > 0.0 else jnp.zeros((2,), jnp.uint32)
             agent_logits, tree_logits = scene_attention_logits(qa, qt, k, compute_dtype=cdt)
             return dropped_scene_attention(
-                agent_logits, tree_logits, v, scene_valid, branch_valid, weights_dropout.words(),
-                rate=weights_dropout.rate, mask_value=c.mask_value, compute_dtype=cdt)
+                agent_logits, tree_logits, v, scene_valid, branch_valid, words,
+                rate=rate, mask_value=c.mask_value, compute_dtype=cdt)
 
         def attend_ego_from(first_step):
             per_branch = jax.vmap(lambda qa, qt, k, ok: branch_causal_probs(

@@ -1,5 +1,7 @@
 """The decoder's scene attention with dropout on its weights, as one function with a
-hand-written reverse rule (training only; planning uses the factorised form).
+hand-written reverse rule (training only; planning uses the factorised form). Training uses
+it at rate 0 too (attention dropout off, or model.dropout 0; no mask is hashed then): its
+reverse rule beats autodiff of the factorised form (bf16 reference step x0.96 of that).
 
 Per head h, with queries q = (agent a, branch m, time t) and scene keys k:
     P = softmax_k(where(mask, la[a, k] + lt[m, t, k], mask_value)),
@@ -89,6 +91,15 @@ def _weights(factors):
     return jnp.where(ok, ea * et * inv_sum, jnp.asarray(1.0 / ea.shape[-1], ea.dtype))
 
 
+def _dropped(x, words, rate: float):
+    """x (H, A, M, n, N) with the hashed keep mask applied and kept entries scaled by
+    1 / (1 - rate), in x's dtype; x itself when rate == 0 (no mask is hashed)."""
+    if rate == 0.0:
+        return x
+    keep = keep_mask(x.shape, words, rate)
+    return jnp.where(keep, x * np.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
+
+
 def _transposed(x, perm):
     """A matmul operand's transpose: in bfloat16 a kept copy (so that the dot stays in the
     bfloat16 matmul library, see dense_grad.kept_transpose); in float32 XLA's own dot folds
@@ -106,9 +117,7 @@ def _forward(agent_logits, tree_logits, values, scene_valid, branch_valid, words
              compute_dtype):
     factors = _softmax_factors(agent_logits, tree_logits, scene_valid, branch_valid)
     probs = _weights(factors)
-    keep = keep_mask(probs.shape, words, rate)
-    dropped = jnp.where(keep, probs * np.asarray(1.0 / (1.0 - rate), probs.dtype),
-                        0.0).astype(compute_dtype)
+    dropped = _dropped(probs, words, rate).astype(compute_dtype)
     heads, agents, branches, steps, keys = probs.shape
     flat = jnp.reshape(dropped, (heads, agents * branches * steps, keys))
     values_by_head = _transposed(values.astype(compute_dtype), (1, 0, 2))  # (H, N, dh)
@@ -144,8 +153,7 @@ def _dropped_mix_bwd(rate, compute_dtype, residuals, g):
     g_by_head = _by_head(g.astype(compute_dtype))  # (H, Q, dh)
     d_dropped = accumulated_matmul(g_by_head, _transposed(values_by_head, (0, 2, 1)))
     d_dropped = jnp.reshape(d_dropped, probs.shape)  # (H, A, M, n, N)
-    keep = keep_mask(probs.shape, words, rate)
-    d_probs = jnp.where(keep, d_dropped * np.asarray(1.0 / (1.0 - rate), wide), 0.0)
+    d_probs = _dropped(d_dropped.astype(wide), words, rate)
     # Zero where a key is invalid (probs is 0 there) and on uniform rows (constant weights).
     d_logits = jnp.where(factors[3], probs * (d_probs - delta), 0.0)
     d_agent = jnp.sum(d_logits, axis=(2, 3)).astype(agent_dtype.dtype)  # (H, A, N)

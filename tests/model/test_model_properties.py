@@ -222,6 +222,43 @@ def test_dropout_only_with_a_key(setups):
     np.testing.assert_allclose(rate_0, eval_a, rtol=1e-5, atol=1e-5)
 
 
+def test_rate_zero_training_gradients_equal_eval_gradients(setups):
+    """With a dropout key at rate 0 (or attention dropout off) the decoder trains through
+    dropped_attention's reverse rule; its parameter gradients equal autodiff of the
+    factorised scene attention that planning (no key) uses."""
+    cfg, params, _ = setups[False]
+    scene, tree, valid = inputs(31)
+    key = jax.random.PRNGKey(3)
+
+    def loss(trainable, cfg, dropout_key):
+        p = {"params": trainable, "constants": params["constants"]}
+        enc = model.encode(p, scene, cfg=cfg)
+        pred = model.decode(p, enc, scene, tree, valid, cfg=cfg, dropout_key=dropout_key)
+        return jnp.mean(jnp.tanh(pred[valid]))
+
+    cfg0 = config_lib.replace(cfg, **{"model.dropout": 0.0})
+    eval_grads = jax.jit(jax.grad(lambda t: loss(t, cfg0, None)))(params["params"])
+    train_grads = jax.jit(jax.grad(lambda t: loss(t, cfg0, key)))(params["params"])
+    flat_eval = jax.tree_util.tree_leaves_with_path(eval_grads)
+    flat_train = jax.tree_util.tree_leaves(train_grads)
+    overall = max(float(jnp.max(jnp.abs(e))) for _, e in flat_eval)
+    scene_query = 0
+    for (path, e), g in zip(flat_eval, flat_train):
+        name = jax.tree_util.keystr(path)
+        scene_query += "scene_block" in name and "query" in name
+        # Leaves whose exact gradient is 0 (e.g. a key bias under softmax) hold rounding
+        # noise: compare those against the overall scale.
+        scale = max(float(jnp.max(jnp.abs(e))), 1e-3 * overall)
+        np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=2e-5,
+                                   err_msg=name)
+    assert scene_query > 0  # the scene attention's own parameters were compared
+    # Attention-weight dropout off, block dropout on: the scene attention is still the kernel
+    # (at rate 0), so only the block dropout moves the output away from eval.
+    no_weights = config_lib.replace(cfg, **{"model.attention_dropout": False})
+    grads = jax.jit(jax.grad(lambda t: loss(t, no_weights, key)))(params["params"])
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads))
+
+
 def test_cost_weight_gradients_finite_and_exact(setups):
     cfg, params, forward = setups[False]
     scene, tree, valid = inputs(40)
