@@ -16,8 +16,8 @@ from flax import linen as nn
 from dtpp_jax.model.dense_grad import dense
 from dtpp_jax.model.dropout import dropout_words
 from dtpp_jax.model.ffn import feed_forward, gelu
+from dtpp_jax.model.norm import layer_norm
 
-LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
 
 
 def dtype_of(name: str):
@@ -101,18 +101,9 @@ class Linear(nn.Module):
         return y
 
 
-def layer_norm(x, scale, bias, eps: float = LAYER_NORM_EPS):
-    """LayerNorm over the last axis in float32 (two-pass variance, as PyTorch)."""
-    x = x.astype(jnp.float32)
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    centred = x - mean
-    var = jnp.mean(centred * centred, axis=-1, keepdims=True)
-    normed = centred * jax.lax.rsqrt(var + eps)
-    return add_last(normed * jnp.reshape(scale, (1,) * (x.ndim - 1) + (-1,)), bias)
-
-
 class LayerNorm(nn.Module):
-    """LayerNorm over the last axis; params scale (D,), bias (D,); eps 1e-5."""
+    """LayerNorm over the last axis; params scale (D,), bias (D,); eps 1e-5 (norm.layer_norm,
+    with its own reverse rule)."""
 
     @nn.compact
     def __call__(self, x):
