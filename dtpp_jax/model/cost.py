@@ -18,7 +18,8 @@ from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
 from dtpp_jax.model.dense_grad import weight_gradient
-from dtpp_jax.model.layers import MLP, add_last, dtype_of, einsum, matmul, torch_uniform
+from dtpp_jax.model.layers import (MLP, PartsLinear, add_last, dtype_of, einsum, matmul,
+                                   torch_uniform)
 
 EGO_FEATURE_NAMES = ("speed", "acceleration", "jerk", "lateral_acceleration")
 
@@ -95,30 +96,6 @@ def cost_from_features(ego_feats, latent_feats, collision, weights, collision_we
     features = jnp.concatenate([ego_feats, latent_feats], axis=-1)
     linear = features @ weights[: features.shape[-1]]
     return linear + collision_weight * collision
-
-
-class PartsLinear(nn.Module):
-    """A Linear layer on the concatenation of `parts` without building it:
-    concat(parts) @ W + b = sum_i parts[i] @ W[rows_i] + b, so a part that is constant
-    along some axes (shape 1 there) is projected once and broadcast.
-
-    __call__(parts: same-rank arrays (..., F_i), broadcastable) -> (..., features).
-    Params kernel (sum F_i, features), bias (features,), as Linear.
-    """
-
-    features: int
-    compute_dtype: str = "float32"
-
-    @nn.compact
-    def __call__(self, parts):
-        fan_in = sum(p.shape[-1] for p in parts)
-        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
-        bias = self.param("bias", torch_uniform(fan_in), (self.features,))
-        cdt, start, total = dtype_of(self.compute_dtype), 0, None
-        for part in parts:
-            term = matmul(part, kernel[start:start + part.shape[-1]], cdt)
-            total, start = term if total is None else total + term, start + part.shape[-1]
-        return add_last(total, bias)
 
 
 def _max_pooled_forward(x, kernel, compute_dtype):

@@ -20,7 +20,7 @@ from dtpp_jax.config import ModelConfig
 from dtpp_jax.model.attention import CrossAttentionBlock, SelfAttentionLayer, masked_softmax
 from dtpp_jax.model.dense_grad import batched_matmul, kept_transpose
 from dtpp_jax.model.dropped_attention import dropped_scene_attention
-from dtpp_jax.model.layers import MLP, dtype_of, einsum, normal_init
+from dtpp_jax.model.layers import MLP, Linear, PartsLinear, dtype_of, einsum, normal_init
 
 
 def time_token_count(steps: int, *, cfg: ModelConfig) -> int:
@@ -149,6 +149,25 @@ class AxisAttention(nn.Module):
         return jnp.transpose(jnp.reshape(by_branch, (agents, steps, branches, dim)), (0, 2, 1, 3))
 
 
+class TrajectoryHead(nn.Module):
+    """The reference's trajectory MLP on [scene decoding, ego decoding]: 2D -> hidden (ELU) ->
+    steps_per_token * 3, with the first layer applied to the two parts separately
+    (layers.PartsLinear) so that the (A, M, n, 2D) concatenation is never written (nor split
+    again in the backward pass). Params layer_0 (2D, hidden), layer_1, as MLP's.
+
+    __call__(scene_out (..., D), ego_out (..., D)) -> (..., steps_per_token * 3).
+    """
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, scene_out, ego_out):
+        c = self.cfg
+        hidden = PartsLinear(c.traj_decoder_hidden, c.compute_dtype, name="layer_0")(
+            [scene_out, ego_out])
+        return Linear(c.steps_per_token * 3, c.compute_dtype, name="layer_1")(jax.nn.elu(hidden))
+
+
 class Decoder(nn.Module):
     """Agent futures under every ego branch.
 
@@ -230,9 +249,7 @@ class Decoder(nn.Module):
         if c.axis_attention:
             ego_out = AxisAttention(c, name="axis_attention")(ego_out, agent_valid, branch_valid,
                                                               deterministic)
-        features = jnp.concatenate([scene_out, ego_out], axis=-1)  # (A, M, n, 2D)
-        offsets = MLP((c.traj_decoder_hidden, c.steps_per_token * 3), "elu", c.compute_dtype,
-                      name="trajectory_head")(features)
+        offsets = TrajectoryHead(c, name="trajectory_head")(scene_out, ego_out)
         agents = agent_tokens.shape[0]
         offsets = jnp.reshape(offsets, (agents, branches, steps, 3))
         futures = offsets + agent_pose[:, None, None, :]

@@ -136,6 +136,30 @@ class MLP(nn.Module):
         return x
 
 
+class PartsLinear(nn.Module):
+    """A Linear layer on the concatenation of `parts` without building it:
+    concat(parts) @ W + b = sum_i parts[i] @ W[rows_i] + b, so a part that is constant
+    along some axes (shape 1 there) is projected once and broadcast.
+
+    __call__(parts: same-rank arrays (..., F_i), broadcastable) -> (..., features).
+    Params kernel (sum F_i, features), bias (features,), as Linear.
+    """
+
+    features: int
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, parts):
+        fan_in = sum(p.shape[-1] for p in parts)
+        kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
+        bias = self.param("bias", torch_uniform(fan_in), (self.features,))
+        cdt, start, total = dtype_of(self.compute_dtype), 0, None
+        for part in parts:
+            term = matmul(part, kernel[start:start + part.shape[-1]], cdt)
+            total, start = term if total is None else total + term, start + part.shape[-1]
+        return add_last(total, bias)
+
+
 class LinearParams(nn.Module):
     """A Linear layer's parameters without the layer: __call__(fan_in) -> (kernel (fan_in,
     features), bias (features,)), initialised as Linear's (for layers that fuse their matmuls)."""
