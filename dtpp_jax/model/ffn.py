@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtpp_jax.model.broadcast import along_last
 from dtpp_jax.model.dense_grad import accumulated_matmul, accumulation_dtype, weight_gradient
 from dtpp_jax.model.dropout import dropout
 
@@ -45,10 +46,6 @@ def gelu_derivative(x):
     return _normal_cdf(x) + x * (_INV_SQRT_2PI * jnp.exp(-0.5 * x * x))
 
 
-def _bias(v, ndim):
-    return jnp.reshape(v, (1,) * (ndim - 1) + (-1,))
-
-
 def _rows_sum(x):
     """Sum over every leading axis: (..., F) -> (F,) in the accumulation dtype."""
     return jnp.sum(jnp.reshape(x, (-1, x.shape[-1])), axis=0, dtype=accumulation_dtype(x.dtype))
@@ -70,10 +67,10 @@ def _forward(x, w1, b1, w2, b2, words, rate, compute_dtype):
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"dropout rate {rate} not in [0, 1)")
     xc, w1c, w2c = (a.astype(compute_dtype) for a in (x, w1, w2))
-    z = accumulated_matmul(xc, w1c) + _bias(b1, x.ndim)
+    z = accumulated_matmul(xc, w1c) + along_last(b1, x.ndim)
     # dropout scales in float32 (1 / 0.9 rounds to 1.109 in bfloat16); the cast follows.
     hidden = dropout(gelu(z), words, rate).astype(compute_dtype)
-    y = accumulated_matmul(hidden, w2c) + _bias(b2, x.ndim)
+    y = accumulated_matmul(hidden, w2c) + along_last(b2, x.ndim)
     # Empty arrays carry the input and parameter dtypes (residuals must be arrays).
     dtypes = tuple(jnp.zeros((0,), a.dtype) for a in (x, w1, b1, w2, b2))
     return y, (xc, z, hidden, w1c, w2c, words, dtypes)

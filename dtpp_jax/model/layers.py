@@ -1,4 +1,5 @@
-"""Basic layers shared by the encoder, decoder and cost: Linear, LayerNorm, MLP, FFN.
+"""Basic layers shared by the encoder, decoder and cost: Linear, PartsLinear, LayerNorm, MLP,
+FFN.
 
 Every matmul goes through `matmul`/`einsum` so that `compute_dtype='bfloat16'` runs it in
 bfloat16 with float32 accumulation; biases, normalisation and activations stay float32.
@@ -13,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
+from dtpp_jax.model.broadcast import along_last
 from dtpp_jax.model.dense_grad import dense
 from dtpp_jax.model.dropout import dropout_words
 from dtpp_jax.model.ffn import feed_forward, gelu
@@ -45,7 +47,7 @@ def einsum(spec: str, a, b, compute_dtype=jnp.float32):
 
 def add_last(x, v):
     """x (..., D) + v (D,) with explicit broadcasting (rank promotion is disabled)."""
-    return x + jnp.reshape(v, (1,) * (x.ndim - 1) + (-1,))
+    return x + along_last(v, x.ndim)
 
 
 def _bucketed(draw, key, shape, dtype):

@@ -23,12 +23,9 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from dtpp_jax.model.broadcast import along_last
+
 LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
-
-
-def _last(v, ndim):
-    """(D,) -> (1, ..., 1, D) of rank ndim."""
-    return jnp.reshape(v, (1,) * (ndim - 1) + (-1,))
 
 
 def _rows(x):
@@ -43,7 +40,7 @@ def _forward(x, scale, bias, eps):
     var = jnp.mean(centred * centred, axis=-1, keepdims=True)
     rstd = jax.lax.rsqrt(var + eps)
     normed = centred * rstd
-    return normed * _last(scale, x.ndim) + _last(bias, x.ndim), (normed, rstd)
+    return normed * along_last(scale, x.ndim) + along_last(bias, x.ndim), (normed, rstd)
 
 
 def layer_norm(x, scale, bias, eps: float = LAYER_NORM_EPS):
