@@ -30,9 +30,9 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 
 
 def full_length_worlds(data: str, cfg, steps: int, count: int):
-    """`count` (file, world, steps) entries: the scenarios with >= `steps` steps, cycled."""
+    """`count` ego-test entries (train.closed_loop.Entry) of `steps` steps, cycled."""
     worlds, _ = closed_loop.load_worlds(data, cfg=cfg, num_steps=steps)
-    full = [w for w in worlds if w[2] == steps]
+    full = [w for w in worlds if w.steps == steps]
     if not full:
         raise SystemExit(f"{data}: no scenario with {steps} steps after t0")
     return [full[i % len(full)] for i in range(count)], len(full)

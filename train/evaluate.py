@@ -157,6 +157,9 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--batch", type=int, default=16)
     add_xla_argument(parser, "the planners")
+    from train.closed_loop import add_ego_arguments
+
+    add_ego_arguments(parser)
     args = parser.parse_args(argv)
     cfg = configs.load(args.config)
     planners = tuple(args.planner.split(","))
@@ -168,7 +171,9 @@ def main(argv=None) -> None:
 
         closed_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
                            reactive=args.mode == "closed_loop_reactive",
-                           batch_size=args.batch, xla=args.xla)
+                           batch_size=args.batch, ego=args.ego, max_egos=args.max_egos,
+                           tests=args.tests,
+                           xla=args.xla)
 
 
 if __name__ == "__main__":

@@ -27,10 +27,20 @@ INDEX_FILE = "index.json"
 FORMAT_VERSION = 1
 
 
-def split_of(scene_id: str, val_fraction: float) -> str:
-    """Deterministic split by scene id (a stable hash, independent of the sample order)."""
+SPLITS = ("train", "val", "test")
+
+
+def split_of(scene_id: str, val_fraction: float, test_fraction: float = 0.0) -> str:
+    """Deterministic split by scene id (a stable hash in [0, 1], independent of the sample
+    order): "val" below val_fraction, "test" above 1 - test_fraction, else "train". A test
+    fraction takes scenes from train only, so the val split does not depend on it."""
+    if not (val_fraction >= 0.0 and test_fraction >= 0.0 and val_fraction + test_fraction <= 1):
+        raise ValueError(f"split fractions val={val_fraction}, test={test_fraction}: expected "
+                         "non-negative fractions that sum to at most 1")
     bucket = int(hashlib.sha256(scene_id.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
-    return "val" if bucket < val_fraction else "train"
+    if bucket < val_fraction:
+        return "val"
+    return "test" if bucket > 1.0 - test_fraction else "train"
 
 
 def _flatten(sample: Sample) -> dict[str, np.ndarray]:
@@ -59,22 +69,24 @@ class ShardWriter:
     """
 
     def __init__(self, out_dir: str | os.PathLike, *, scene_cfg: SceneConfig = SceneConfig(),
-                 shard_size: int = 256, val_fraction: float = 0.1):
+                 shard_size: int = 256, val_fraction: float = 0.1, test_fraction: float = 0.0):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.scene_cfg, self.shard_size, self.val_fraction = scene_cfg, shard_size, val_fraction
-        self._pending: dict[str, list[tuple[str, Sample]]] = {"train": [], "val": []}
+        self.scene_cfg, self.shard_size = scene_cfg, shard_size
+        self.val_fraction, self.test_fraction = val_fraction, test_fraction
+        split_of("", val_fraction, test_fraction)  # checks the fractions
+        self._pending: dict[str, list[tuple[str, Sample]]] = {s: [] for s in SPLITS}
         self._shards: list[dict] = []
         self.counts: dict[str, dict[str, int]] = {}
         self.skipped: list[dict[str, str]] = []
-        self.scenes: dict[str, set[str]] = {"train": set(), "val": set()}
+        self.scenes: dict[str, set[str]] = {s: set() for s in SPLITS}
 
     def add(self, scene_id: str, source: str, sample: Sample) -> None:
         sample.validate(self.scene_cfg, source=f"{source}:{scene_id}")
-        split = split_of(scene_id, self.val_fraction)
+        split = split_of(scene_id, self.val_fraction, self.test_fraction)
         self._pending[split].append((scene_id, sample))
         self.scenes[split].add(scene_id)
-        per_source = self.counts.setdefault(source, {"train": 0, "val": 0})
+        per_source = self.counts.setdefault(source, {s: 0 for s in SPLITS})
         per_source[split] += 1
         if len(self._pending[split]) >= self.shard_size:
             self._flush(split)
@@ -97,16 +109,17 @@ class ShardWriter:
 
     def close(self, extra: dict | None = None) -> dict:
         """Flush the remainder and write index.json (atomically); returns the index."""
-        for split in ("train", "val"):
+        for split in SPLITS:
             self._flush(split)
         index = {
             "format": FORMAT_VERSION,
             "scene_cfg": dataclasses.asdict(self.scene_cfg),
             "val_fraction": self.val_fraction,
+            "test_fraction": self.test_fraction,
             "shards": self._shards,
             "counts": self.counts,
             "samples": {split: sum(s["count"] for s in self._shards if s["split"] == split)
-                        for split in ("train", "val")},
+                        for split in SPLITS},
             "scenes": {split: len(ids) for split, ids in self.scenes.items()},
             "skipped": self.skipped,
             **(extra or {}),

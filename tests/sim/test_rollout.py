@@ -243,6 +243,6 @@ def test_closed_loop_report_on_shared_scenes(tmp_path):
                                 reactive=False, batch_size=2, max_scenes=2, num_steps=40)
     summary = report["planners"]["log_replay"]["summary"]
     assert summary["scenes"] == 2 and 0.0 <= summary["CL-NR"] <= 1.0
-    for scene in report["planners"]["log_replay"]["per_scene"]:
+    for scene in report["planners"]["log_replay"]["per_test"]:
         assert scene["max_deviation_from_log_m"] < 1.5
     assert (tmp_path / "closed_loop.json").exists() and (tmp_path / "rollouts.png").exists()
