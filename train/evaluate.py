@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -138,7 +139,8 @@ def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out
         lines += ["", "![planned trees](trees.png)"]
     curves = Path(checkpoint_dir or "") / "curves.png"
     if checkpoint_dir and curves.exists():
-        lines += ["", f"![training curves]({curves.resolve()})"]
+        link = os.path.relpath(curves.resolve(), out_dir.resolve())  # the report moves with it
+        lines += ["", f"![training curves]({link})"]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
     print(table)
     return results

@@ -192,7 +192,7 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     params, opt_state = jax.device_put((state["params"], state["opt_state"]), replicated)
     print(f"data-parallel over {mesh.size} device(s): {[str(d) for d in mesh.devices.flat]}",
           flush=True)
-    progress = tqdm(total=total_steps, initial=start, desc=f"train {cfg.name}", unit="step")
+    progress = TrainingProgress(cfg.name, total_steps, start, options.time_limit_s)
     step, out_of_time = start, False
     while step < total_steps:
         epoch, offset = divmod(step, steps_per_epoch)
@@ -202,11 +202,11 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
             params, opt_state, metrics = step_fn(params, opt_state,
                                                  jax.device_put(batch, batch_sharding), key)
             step += 1
-            progress.update(1)
             if step % options.log_every == 0 or step == total_steps:
                 last = jax.device_get(metrics)
                 log.write(step, "train", last)
-                progress.set_postfix(loss=f"{float(last['loss']):.3f}")
+                progress.loss = float(last["loss"])
+            progress.update(step)
             if val_set is not None and (step % options.eval_every == 0 or step == total_steps):
                 val = evaluate_split(eval_fn, params, val_set, batch_size, options.val_batches,
                                      jax.random.PRNGKey(0), batch_sharding)
@@ -229,6 +229,35 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     progress.close()
     plot_curves(log.path, workdir_path / "curves.png")
     return {k: float(v) for k, v in last.items()}
+
+
+class TrainingProgress:
+    """The training progress bar: with a time limit its total is the time budget (s) and the
+    steps are shown beside it; without one, steps of the step total."""
+
+    def __init__(self, name: str, total_steps: int, start_step: int, time_limit_s: float):
+        self.timed, self.loss, self.began = time_limit_s > 0, None, time.perf_counter()
+        if self.timed:
+            self.bar = tqdm(total=round(time_limit_s), desc=f"train {name} (time budget)",
+                            unit="s", bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} s "
+                            "[{elapsed}<{remaining}{postfix}]")
+        else:
+            self.bar = tqdm(total=total_steps, initial=start_step, desc=f"train {name}",
+                            unit="step")
+
+    def update(self, step: int) -> None:
+        """Called after every step with the number of steps done."""
+        postfix = {} if self.loss is None else {"loss": f"{self.loss:.3f}"}
+        if self.timed:
+            elapsed = min(round(time.perf_counter() - self.began), self.bar.total)
+            self.bar.update(elapsed - self.bar.n)
+            self.bar.set_postfix(step=step, **postfix, refresh=False)
+        else:
+            self.bar.update(step - self.bar.n)
+            self.bar.set_postfix(**postfix, refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def _load_val(directory: str, cfg: Config):
