@@ -100,7 +100,10 @@ def enable_compilation_cache() -> None:
 
 def maybe_init_distributed() -> None:
     if os.environ.get("JAX_COORDINATOR_ADDRESS") and os.environ.get("JAX_NUM_PROCESSES"):
-        jax.distributed.initialize()
+        # jax reads only the coordinator address from the environment.
+        process_id = os.environ.get("JAX_PROCESS_ID")
+        jax.distributed.initialize(num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
+                                   process_id=None if process_id is None else int(process_id))
 
 
 class MetricsLog:
