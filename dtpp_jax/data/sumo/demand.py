@@ -15,6 +15,8 @@ import numpy as np
 VEHICLE_RATE = {"grid_tls": (0.45, 0.8), "spider_unsig": (0.3, 0.55), "arterial": (0.6, 1.0),
                 "merge": (0.7, 1.1), "roundabout": (0.3, 0.55)}
 PEDESTRIAN_RATE = (0.1, 0.3)
+MAX_SPEED_FACTOR = 1.0  # desired speed / posted limit: nobody plans to speed
+MIN_TIME_GAP_S = 1.2  # smallest desired time gap (IDM tau) of any driver population
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,42 +49,59 @@ def vehicle_types(rng: np.random.Generator, *, allow_bicycles: bool, count: int 
 
 
 def _body(rng: np.random.Generator, vclass: str) -> dict:
-    """Box size (m) and dynamics limits by vehicle class."""
+    """Box size (m), comfortable acceleration / deceleration (m/s^2) and top speed (m/s).
+
+    For IDM, `accel` and `decel` are the comfortable values a and b; SUMO only brakes harder
+    (up to `emergencyDecel`) when a leader brakes unexpectedly.
+    """
     if vclass == "truck":
         size = (rng.uniform(7.0, 12.0), rng.uniform(2.35, 2.55), rng.uniform(3.0, 3.8))
-        limits = {"accel": rng.uniform(0.9, 1.5), "decel": rng.uniform(3.5, 4.5),
+        limits = {"accel": rng.uniform(0.7, 1.1), "decel": rng.uniform(1.5, 2.2),
                   "maxSpeed": rng.uniform(22.0, 27.0)}
     elif vclass == "bicycle":
         size = (rng.uniform(1.6, 1.9), rng.uniform(0.6, 0.75), rng.uniform(1.6, 1.8))
-        limits = {"accel": rng.uniform(0.8, 1.4), "decel": rng.uniform(2.5, 3.5),
+        limits = {"accel": rng.uniform(0.6, 1.0), "decel": rng.uniform(1.5, 2.2),
                   "maxSpeed": rng.uniform(4.5, 7.0)}
     else:
         size = (rng.uniform(4.1, 5.1), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.75))
-        limits = {"accel": rng.uniform(2.0, 3.4), "decel": rng.uniform(4.0, 5.5),
+        limits = {"accel": rng.uniform(1.0, 1.8), "decel": rng.uniform(1.8, 2.6),
                   "maxSpeed": rng.uniform(40.0, 55.0)}
     body = {"length": size[0], "width": size[1], "height": size[2], **limits}
     return {k: round(float(v), 3) for k, v in body.items()}
 
 
 def _driver(rng: np.random.Generator, vclass: str) -> dict:
-    """Car-following and (sub-lane) lane-changing parameters of one driver population."""
-    speed_mean = rng.uniform(0.9, 1.15) if vclass != "bicycle" else 1.0
+    """Car-following, junction and (sub-lane) lane-changing parameters of one careful driver
+    population.
+
+    IDM (smooth acceleration, no random dawdling) with a desired speed of at most the posted
+    limit (speedFactor <= MAX_SPEED_FACTOR), a desired time gap `tau` >= MIN_TIME_GAP_S and a
+    standstill gap `minGap` >= 2.5 m; lane changes only into gaps the follower accepts
+    (lcAssertive <= 1), no impatience at junctions, slow lateral motion.
+    """
+    speed_mean = rng.uniform(0.78, 0.95) if vclass != "bicycle" else 0.9
     driver = {
-        "carFollowModel": str(rng.choice(["Krauss", "IDM"])),
-        "speedFactor": f"normc({speed_mean:.3f},0.100,0.600,1.300)",
-        "sigma": round(float(rng.uniform(0.1, 0.5)), 3),
-        "tau": round(float(rng.uniform(0.8, 1.6)), 3),
-        "minGap": round(float(rng.uniform(1.5, 3.0)), 3),
-        "emergencyDecel": 9.0,
-        "lcAssertive": round(float(rng.uniform(0.8, 2.5)), 3),
-        "lcSpeedGain": round(float(rng.uniform(0.5, 3.0)), 3),
-        "lcCooperative": round(float(rng.uniform(0.3, 1.0)), 3),
-        "lcStrategic": round(float(rng.uniform(0.5, 2.0)), 3),
-        "lcKeepRight": round(float(rng.uniform(0.3, 1.5)), 3),
-        "maxSpeedLat": round(float(rng.uniform(0.8, 1.6)), 3),
-        "minGapLat": round(float(rng.uniform(0.4, 0.9)), 3),
-        "latAlignment": "right" if vclass == "bicycle" else str(rng.choice(["center",
-                                                                            "arbitrary"])),
+        "carFollowModel": "IDM",
+        "speedFactor": f"normc({speed_mean:.3f},0.050,0.650,{MAX_SPEED_FACTOR:.3f})",
+        "sigma": 0.0,
+        "tau": round(float(rng.uniform(MIN_TIME_GAP_S + 0.1, 1.9)), 3),
+        "delta": round(float(rng.uniform(3.5, 4.5)), 3),
+        "minGap": round(float(rng.uniform(2.5, 3.5)), 3),
+        "emergencyDecel": 7.5,
+        "impatience": 0.0,
+        "jmIgnoreFoeProb": 0.0,
+        "jmTimegapMinor": round(float(rng.uniform(2.0, 3.0)), 3),
+        "lcAssertive": round(float(rng.uniform(0.7, 1.0)), 3),
+        "lcSpeedGain": round(float(rng.uniform(0.8, 2.0)), 3),
+        "lcCooperative": round(float(rng.uniform(0.6, 1.0)), 3),
+        "lcStrategic": round(float(rng.uniform(0.8, 2.0)), 3),
+        "lcKeepRight": round(float(rng.uniform(0.5, 1.5)), 3),
+        "lcImpatience": 0.0,
+        "lcSigma": 0.0,
+        "lcAccelLat": round(float(rng.uniform(0.4, 0.7)), 3),
+        "maxSpeedLat": round(float(rng.uniform(0.6, 1.0)), 3),
+        "minGapLat": round(float(rng.uniform(0.7, 1.0)), 3),
+        "latAlignment": "right" if vclass == "bicycle" else "center",
     }
     return driver
 

@@ -2,8 +2,9 @@
 
 A scenario is fully determined by (seed, index): the network kind is kinds[index % len(kinds)],
 and one numpy SeedSequence([seed, index, attempt]) draws the network knobs, the demand and
-SUMO's own --seed. No wall-clock time or temporary path enters a file, so the same seed gives
-the same bytes.
+SUMO's own --seed. An attempt is re-drawn (attempt + 1) when its recording has a collision or
+a teleport, two vehicle boxes overlap, or no car spans the whole recording. No wall-clock time or temporary path enters
+a file, so the same seed gives the same bytes.
 """
 from __future__ import annotations
 
@@ -22,11 +23,12 @@ from dtpp_jax.data.sumo import binaries
 from dtpp_jax.data.sumo.demand import build_demand
 from dtpp_jax.data.sumo.map_features import export_map
 from dtpp_jax.data.sumo.networks import KINDS, build_network
+from dtpp_jax.data.sumo.quality import driving_quality
 from dtpp_jax.data.sumo.recorder import STEP_S, record
 from dtpp_jax.data.sumo.scenario import NoEgoError, build_scenario
 
 INDEX_FILE = "index.json"
-MAX_ATTEMPTS = 4  # re-draws when no car spans the whole recording
+MAX_ATTEMPTS = 6  # re-draws of a recording with a collision / teleport or without an ego
 DEFAULT_DATASET = {"num_scenarios": 24, "seed": 0, "duration_s": 20.0, "warmup_s": 60.0}
 
 
@@ -41,7 +43,8 @@ def generate_scenarios(out_dir: str | os.PathLike, *, num_scenarios: int, seed: 
     `index.json`. Returns the pickle paths in index order. Deterministic in `seed`.
 
     Raises ValueError for bad arguments (unknown kind, non-positive counts or durations),
-    SumoUnavailableError when the SUMO extra is not installed.
+    SumoUnavailableError when the SUMO extra is not installed, NoEgoError when no attempt of
+    a scenario gives a clean recording (module docstring).
     """
     jobs = _jobs(num_scenarios=num_scenarios, seed=seed, kinds=kinds, duration_s=duration_s,
                  warmup_s=warmup_s, current_time_index=current_time_index, workers=workers)
@@ -145,9 +148,11 @@ def _run_jobs(jobs: list[dict], out: Path, *, workers: int, progress: bool) -> l
 
 
 def simulate_scenario(job: dict, work_dir: Path) -> dict:
-    """Build the network, demand and SUMO run of one job; return its scenario dict."""
+    """Build the network, demand and SUMO run of one job; return its scenario dict (the first
+    attempt with a clean recording: no collision, no teleport, an ego)."""
     import sumolib
 
+    reasons = []
     for attempt in range(MAX_ATTEMPTS):
         rng = np.random.default_rng(np.random.SeedSequence([job["seed"], job["index"], attempt]))
         attempt_dir = work_dir / f"attempt{attempt}"
@@ -160,6 +165,10 @@ def simulate_scenario(job: dict, work_dir: Path) -> dict:
         sumo_seed = int(rng.integers(1, 2**31 - 1))
         recording = record(network.net_file, demand.route_file, seed=sumo_seed,
                            warmup_s=job["warmup_s"], num_steps=job["num_steps"])
+        if recording.collisions or recording.teleports:
+            reasons.append(f"attempt {attempt}: {len(recording.collisions)} collision(s), "
+                           f"{recording.teleports} teleport(s)")
+            continue
         map_export = export_map(net)
         scenario_id = f"sumo_{job['kind']}_{job['seed']}_{job['index']:04d}"
         metadata = {"sumo_kind": job["kind"], "sumo_network": network.params,
@@ -167,17 +176,32 @@ def simulate_scenario(job: dict, work_dir: Path) -> dict:
                     "generator_seed": job["seed"], "generator_index": job["index"],
                     "generator_attempt": attempt, "warmup_s": job["warmup_s"],
                     "num_lane_changes": count_lane_changes(recording),
+                    "num_collisions": len(recording.collisions),
+                    "num_teleports": recording.teleports,
                     "vehicle_types": demand.vehicle_types,
                     "source": "sumo-libsumo"}
         try:
-            return build_scenario(recording, map_export.features, map_export.lane_ids,
-                                  scenario_id=scenario_id,
-                                  current_time_index=job["current_time_index"],
-                                  extra_metadata=metadata)
-        except NoEgoError:
+            scenario = build_scenario(recording, map_export.features, map_export.lane_ids,
+                                      scenario_id=scenario_id,
+                                      current_time_index=job["current_time_index"],
+                                      extra_metadata=metadata)
+        except NoEgoError as err:
+            reasons.append(f"attempt {attempt}: {err}")
             continue
-    raise NoEgoError(f"scenario {job['kind']} seed {job['seed']} index {job['index']}: no car "
-                     f"spans the whole recording after {MAX_ATTEMPTS} attempts")
+        touching = vehicle_overlaps(scenario)
+        if touching:  # SUMO does not flag every contact (e.g. cars blocking a junction)
+            reasons.append(f"attempt {attempt}: {touching} overlapping vehicle box pairs")
+            continue
+        return scenario
+    raise NoEgoError(f"scenario {job['kind']} seed {job['seed']} index {job['index']}: no clean "
+                     f"recording in {MAX_ATTEMPTS} attempts ({'; '.join(reasons)})")
+
+
+def vehicle_overlaps(scenario: dict) -> int:
+    """Number of (step, vehicle, vehicle) pairs whose recorded boxes intersect."""
+    tracks = scenario["tracks"]
+    return sum(tracks[a]["type"] == "VEHICLE" and tracks[b]["type"] == "VEHICLE"
+               for _, a, b in driving_quality(scenario).overlaps)
 
 
 def count_lane_changes(recording) -> int:

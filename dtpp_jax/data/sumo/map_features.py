@@ -3,7 +3,8 @@
 Feature ids are consecutive integers stored as str keys (as in native Waymo files), and
 `entry_lanes` / `exit_lanes` hold int ids. Lanes are every vehicle lane of the network
 including the junction-internal lanes (SUMO's connection paths through intersections), so
-the lane graph is connected through junctions. Geometry is the network frame, metres, z = 0.
+the lane graph is connected through junctions; long lanes are split into pieces of at most
+MAX_LANE_PIECE_M, chained by the same graph. Geometry is the network frame, metres, z = 0.
 """
 from __future__ import annotations
 
@@ -14,15 +15,18 @@ import numpy as np
 from dtpp_jax.data.sumo.geometry import densify, offset, with_zeros
 
 POINT_SPACING_M = 0.5  # polyline resolution, like native Waymo maps
+MAX_LANE_PIECE_M = 50.0  # lanes are exported in pieces at most this long (nuPlan-sized lanes)
 MPS_TO_KMH, MPS_TO_MPH = 3.6, 2.2369362920544
 
 
 @dataclasses.dataclass(frozen=True)
 class MapExport:
-    """map_features (feature id str -> dict) and sumo lane id -> feature id (int)."""
+    """map_features (feature id str -> dict) and sumo lane id -> feature ids (int) of its
+    pieces in driving order (`lane_ids`: the first piece, where a lane begins)."""
 
     features: dict
     lane_ids: dict
+    lane_pieces: dict
 
 
 def is_vehicle_lane(lane) -> bool:
@@ -31,32 +35,87 @@ def is_vehicle_lane(lane) -> bool:
 
 
 def export_map(net) -> MapExport:
-    """Convert a sumolib Net read with withInternal=True to ScenarioNet map features."""
+    """Convert a sumolib Net read with withInternal=True to ScenarioNet map features.
+
+    Every vehicle lane becomes ceil(length / MAX_LANE_PIECE_M) lane features of equal length
+    (consecutive pieces share an end point and are each other's exit / entry lane); the last
+    piece leads to the first piece of every SUMO successor. Junction-internal pieces
+    (`interpolating`) carry as speed limit the largest limit of the road lanes they join
+    (nuPlan's lane-connector rule); `sumo_speed_limit_kmh` keeps SUMO's own (turn-speed
+    limited) value.
+    """
     lanes = [lane for edge in net.getEdges(withInternal=True)
              if edge.getFunction() in ("", "internal") for lane in edge.getLanes()
              if is_vehicle_lane(lane)]
-    lane_ids = {lane.getID(): index for index, lane in enumerate(lanes)}
-    exits, entries = _lane_graph(lanes, lane_ids)
+    index_of = {lane.getID(): index for index, lane in enumerate(lanes)}
+    exits, entries = _lane_graph(lanes, index_of)
+    pieces = [split_polyline(densify(lane.getShape(), POINT_SPACING_M), MAX_LANE_PIECE_M)
+              for lane in lanes]
+    first_ids = np.cumsum([0] + [len(p) for p in pieces])
+    piece_ids = [list(range(first_ids[i], first_ids[i + 1])) for i in range(len(lanes))]
     features: dict = {}
-    for lane in lanes:
-        index = lane_ids[lane.getID()]
+    for index, lane in enumerate(lanes):
         internal = lane.getEdge().getFunction() == "internal"
-        bike_only = not lane.allows("passenger")
-        features[str(index)] = {
-            "type": "LANE_BIKE_LANE" if bike_only else "LANE_SURFACE_STREET",
-            "polyline": with_zeros(densify(lane.getShape(), POINT_SPACING_M)),
-            "entry_lanes": sorted(entries[index]),
-            "exit_lanes": sorted(exits[index]),
-            "speed_limit_kmh": round(float(lane.getSpeed()) * MPS_TO_KMH, 3),
-            "speed_limit_mph": round(float(lane.getSpeed()) * MPS_TO_MPH, 3),
-            "lane_width_m": round(float(lane.getWidth()), 3),
-            "interpolating": internal,
-            "sumo_id": lane.getID(),
-        }
+        limit = _connector_limit(index, lanes, exits, entries) if internal else lane.getSpeed()
+        ids = piece_ids[index]
+        for order, (feature_id, polyline) in enumerate(zip(ids, pieces[index])):
+            last = order == len(ids) - 1
+            features[str(feature_id)] = {
+                "type": "LANE_BIKE_LANE" if not lane.allows("passenger") else
+                        "LANE_SURFACE_STREET",
+                "polyline": with_zeros(polyline),
+                "entry_lanes": ([piece_ids[j][-1] for j in sorted(entries[index])]
+                                if order == 0 else [ids[order - 1]]),
+                "exit_lanes": ([piece_ids[j][0] for j in sorted(exits[index])] if last
+                               else [ids[order + 1]]),
+                "speed_limit_kmh": round(float(limit) * MPS_TO_KMH, 3),
+                "speed_limit_mph": round(float(limit) * MPS_TO_MPH, 3),
+                "sumo_speed_limit_kmh": round(float(lane.getSpeed()) * MPS_TO_KMH, 3),
+                "lane_width_m": round(float(lane.getWidth()), 3),
+                "interpolating": internal,
+                "sumo_id": lane.getID(),
+                "sumo_piece": order,
+            }
     extras = _crosswalks(net) + _road_lines_and_edges(net, lanes)
     for offset_index, feature in enumerate(extras):
-        features[str(len(lanes) + offset_index)] = feature
-    return MapExport(features=features, lane_ids=lane_ids)
+        features[str(int(first_ids[-1]) + offset_index)] = feature
+    lane_pieces = {lane.getID(): piece_ids[i] for i, lane in enumerate(lanes)}
+    return MapExport(features=features,
+                     lane_ids={lane_id: ids[0] for lane_id, ids in lane_pieces.items()},
+                     lane_pieces=lane_pieces)
+
+
+def split_polyline(points: np.ndarray, max_length: float) -> list[np.ndarray]:
+    """Cut a polyline (N, 2) m into ceil(length / max_length) pieces of equal arc length;
+    each piece (N_i >= 2, 2) starts where the previous one ends."""
+    points = np.asarray(points, np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=-1))])
+    count = max(1, int(np.ceil(arc[-1] / max_length - 1e-9)))
+    cuts = arc[-1] * np.arange(count + 1) / count
+    pieces = []
+    for start, end in zip(cuts[:-1], cuts[1:]):
+        ends = np.stack([np.interp([start, end], arc, points[:, 0]),
+                         np.interp([start, end], arc, points[:, 1])], axis=-1)
+        inside = points[(arc > start + 1e-6) & (arc < end - 1e-6)]
+        pieces.append(np.concatenate([ends[:1], inside, ends[1:]], axis=0))
+    return pieces
+
+
+def _connector_limit(index: int, lanes: list, exits: list, entries: list) -> float:
+    """m/s: the largest speed limit of the road lanes a junction-internal lane joins (through
+    chains of internal lanes)."""
+    limits, seen, stack = [], {index}, [index]
+    while stack:
+        current = stack.pop()
+        for neighbour in exits[current] | entries[current]:
+            if neighbour in seen:
+                continue
+            seen.add(neighbour)
+            if lanes[neighbour].getEdge().getFunction() == "internal":
+                stack.append(neighbour)
+            else:
+                limits.append(lanes[neighbour].getSpeed())
+    return max(limits) if limits else lanes[index].getSpeed()
 
 
 def _lane_graph(lanes: list, lane_ids: dict) -> tuple[list[set], list[set]]:

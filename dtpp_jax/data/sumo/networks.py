@@ -6,7 +6,8 @@ Kinds (each randomised by the caller's numpy Generator):
   arterial       multi-lane urban arterial (2-3 lanes per direction) with side streets,
                  mixed signalised / priority junctions, sidewalks, crossings
   merge          one-way motorway with an on-ramp (acceleration lane), a lane drop and an off-ramp
-  roundabout     single- or two-lane roundabout with 3-5 two-way arms, sidewalks, crossings
+  roundabout     single- or two-lane roundabout (30-40 m radius) with 3-5 two-way arms,
+                 wide entry / exit curves, sidewalks, crossings
 All coordinates are metres in SUMO's network frame (x east, y north).
 """
 from __future__ import annotations
@@ -23,8 +24,18 @@ KINDS = ("grid_tls", "spider_unsig", "arterial", "merge", "roundabout")
 # Kinds whose network has sidewalks (and therefore pedestrians and crossings).
 PEDESTRIAN_KINDS = frozenset({"grid_tls", "spider_unsig", "arterial", "roundabout"})
 
-# Options every network shares: no U-turns, right-hand traffic, quiet, deterministic.
-_COMMON_OPTIONS = ["--no-turnarounds", "true", "--no-warnings", "true", "--xml-validation", "never"]
+# Junction turns: SUMO caps each path's speed at an average lateral acceleration (m/s^2);
+# its default 5.5 is beyond a comfortable driver, so careful drivers turn at this one.
+TURN_LATERAL_ACCEL = 2.0
+# Options every network shares: no U-turns, right-hand traffic, smooth and wide junction paths
+# (internal-link-detail points per curve), comfortable turn speeds, quiet, deterministic.
+# Corner radius (m) of junctions: paths a 5 m car follows with a comfortable steering angle.
+JUNCTION_RADIUS_M = 9.0
+ROUNDABOUT_JUNCTION_RADIUS_M = 16.0  # entries and exits: wide deflection curves
+_COMMON_OPTIONS = ["--no-turnarounds", "true", "--junctions.internal-link-detail", "12",
+                   "--junctions.limit-turn-speed", f"{TURN_LATERAL_ACCEL}",
+                   "--default.junctions.radius", f"{JUNCTION_RADIUS_M}",
+                   "--no-warnings", "true", "--xml-validation", "never"]
 _PEDESTRIAN_OPTIONS = ["--sidewalks.guess", "true", "--sidewalks.guess.max-speed", "17.0",
                        "--crossings.guess", "true", "--walkingareas", "true"]
 
@@ -129,10 +140,10 @@ def _merge(rng: np.random.Generator, work_dir: Path, net_file: Path) -> dict:
              ("CD", "C", "D", lanes, params["speed"], 3, ""),
              ("DE", "D", "E", lanes, params["speed"], 3, ""),
              ("DX", "D", "X", 1, params["ramp_speed"], 1, off_shape)]
-    # Ramp lane -> new rightmost lane; main lanes shift one to the left; the added lane ends
-    # at C (zipper merge), so ramp traffic must change lanes.
+    # Ramp lane -> new rightmost lane (the acceleration lane); main lanes shift one to the
+    # left; the acceleration lane ends at C, so ramp traffic must change lanes before it.
     connections = [("RB", "BC", 0, 0)] + [("AB", "BC", i, i + 1) for i in range(lanes)]
-    connections += [("BC", "CD", 0, 0)] + [("BC", "CD", i + 1, i) for i in range(lanes)]
+    connections += [("BC", "CD", i + 1, i) for i in range(lanes)]
     connections += [("CD", "DE", i, i) for i in range(lanes)] + [("CD", "DX", 0, 0)]
     _netconvert_plain(work_dir, net_file, nodes, edges, connections=connections, extra=[])
     return params
@@ -140,7 +151,7 @@ def _merge(rng: np.random.Generator, work_dir: Path, net_file: Path) -> dict:
 
 def _roundabout(rng: np.random.Generator, work_dir: Path, net_file: Path) -> dict:
     arms = int(rng.integers(3, 6))
-    params = {"arms": arms, "radius_m": float(np.round(rng.uniform(20.0, 30.0), 1)),
+    params = {"arms": arms, "radius_m": float(np.round(rng.uniform(30.0, 40.0), 1)),
               "ring_lanes": int(rng.choice([1, 1, 2])), "rotation_deg": float(
                   np.round(rng.uniform(0.0, 90.0), 1)), "speed": 11.11}
     radius, arm_length = params["radius_m"], 140.0
@@ -148,7 +159,8 @@ def _roundabout(rng: np.random.Generator, work_dir: Path, net_file: Path) -> dic
               + float(rng.uniform(-0.25, 0.25)) * (2.0 * math.pi / arms) for k in range(arms)]
     nodes, edges, ring = [], [], []
     for k, angle in enumerate(angles):
-        nodes.append((f"r{k}", radius * math.cos(angle), radius * math.sin(angle), "priority"))
+        nodes.append((f"r{k}", radius * math.cos(angle), radius * math.sin(angle), "priority",
+                      ROUNDABOUT_JUNCTION_RADIUS_M))
         nodes.append((f"a{k}", (radius + arm_length) * math.cos(angle),
                       (radius + arm_length) * math.sin(angle), "priority"))
         edges += _two_way(f"a{k}", f"r{k}", 1, params["speed"], priority=1)
@@ -174,10 +186,14 @@ def _two_way(a: str, b: str, lanes: int, speed: float, *, priority: int) -> list
 def _netconvert_plain(work_dir: Path, net_file: Path, nodes: list[tuple], edges: list[tuple], *,
                       connections: list[tuple] = (), roundabout: tuple | None = None,
                       extra: list[str]) -> None:
-    """Write plain-XML nodes/edges(/connections) and run netconvert on them."""
+    """Write plain-XML nodes/edges(/connections) and run netconvert on them.
+
+    nodes: (id, x m, y m, SUMO junction type[, corner radius m]); edges: as _two_way makes.
+    """
     stem = net_file.name.replace(".net.xml", "")
-    node_lines = [f'    <node id="{n}" x="{x:.2f}" y="{y:.2f}" type="{t}"/>'
-                  for n, x, y, t in nodes]
+    node_lines = [f'    <node id="{n}" x="{x:.2f}" y="{y:.2f}" type="{t}"'
+                  + (f' radius="{extra[0]:.1f}"' if extra else "") + "/>"
+                  for n, x, y, t, *extra in nodes]
     edge_lines = []
     for edge_id, a, b, lanes, speed, priority, shape in edges:
         shape_attr = f' shape="{shape}"' if shape else ""

@@ -2,8 +2,10 @@
 
 The simulation uses the sub-lane model (continuous lateral motion during lane changes), no
 teleports, and SUMO's own `--seed`; after a warm-up the state of every vehicle, person and
-traffic light is read at every 0.1 s step. Values are SUMO's raw conventions (front-bumper
-positions, angles in degrees clockwise from north); scenario.py converts them.
+traffic light is read at every 0.1 s step, together with every collision SUMO detects
+(on roads and inside junctions, vehicles and pedestrians alike) and every teleport. Values
+are SUMO's raw conventions (front-bumper positions, angles in degrees clockwise from north);
+scenario.py converts them.
 """
 from __future__ import annotations
 
@@ -44,12 +46,16 @@ class Recording:
 
     signal_links: tls id -> list over link index of (incoming lane, outgoing lane, via lane).
     signal_states: tls id -> list of T state strings (one char per link, SUMO's 'rRgGyYuoOs').
+    collisions: (step, collider id, victim id, SUMO collision type) per detected collision.
+    teleports: number of vehicles SUMO teleported while recording (0 with teleports off).
     """
 
     num_steps: int
     objects: dict
     signal_links: dict
     signal_states: dict
+    collisions: list = dataclasses.field(default_factory=list)
+    teleports: int = 0
 
 
 def _backend():
@@ -75,7 +81,8 @@ def sumo_command(net_file: Path, route_file: Path, *, seed: int, end_s: float,
             "--step-length", f"{STEP_S}", "--lateral-resolution", f"{lateral_resolution}",
             "--seed", str(int(seed)), "--begin", "0", "--end", f"{end_s:.1f}",
             "--time-to-teleport", "-1", "--collision.action", "warn",
-            "--collision.check-junctions", "false", "--max-depart-delay", "20",
+            "--intermodal-collision.action", "warn",
+            "--collision.check-junctions", "true", "--max-depart-delay", "20",
             "--ignore-route-errors", "true",
             "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
             "--xml-validation", "never", "--threads", "1"]
@@ -104,16 +111,20 @@ def record(net_file: Path, route_file: Path, *, seed: int, warmup_s: float, num_
                  for tls in signal_ids}
         states = {tls: [] for tls in signal_ids}
         objects: dict = {}
+        collisions, teleports = [], 0
         for step in range(num_steps):
             sumo.simulationStep()
             _log_vehicles(sumo, objects, step)
             _log_persons(sumo, objects, step)
             for tls in signal_ids:
                 states[tls].append(sumo.trafficlight.getRedYellowGreenState(tls))
+            collisions += [(step, c.collider, c.victim, c.type)
+                           for c in sumo.simulation.getCollisions()]
+            teleports += sumo.simulation.getStartingTeleportNumber()
     finally:
         sumo.close()
     return Recording(num_steps=num_steps, objects=objects, signal_links=links,
-                     signal_states=states)
+                     signal_states=states, collisions=collisions, teleports=teleports)
 
 
 def _log_vehicles(sumo, objects: dict, step: int) -> None:

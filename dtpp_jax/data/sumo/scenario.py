@@ -3,14 +3,23 @@
 Conversions from SUMO's conventions: angle (degrees clockwise from north) -> yaw (radians
 counter-clockwise from +x, wrapped to [-pi, pi)); front-bumper position -> box centre (half a
 length back along the heading); velocity = longitudinal speed along the heading plus the
-sub-lane lateral speed along the left normal (m/s, world frame). Only dicts, lists, str,
-int/float/bool/None and numpy arrays are stored, so the project's safe unpickler reads it.
+sub-lane lateral speed along the left normal (m/s, world frame).
+
+Heading of vehicles: SUMO keeps both bumpers on the lane and reports the chord between them
+as the angle, which is not the heading of a car with a fixed rear axle (off by half the arc
+angle in curves). The exported heading is that of a kinematic car whose rear axle, REAR_AXLE_M
+behind the box centre (nuPlan's vehicle, as the closed-loop ego uses), is dragged by the
+centre: the rear axle moves straight towards the centre's new position (a tractrix), so the
+rear axle always moves along the heading, as the closed-loop tracker's bicycle model does.
+
+Only dicts, lists, str, int/float/bool/None and numpy arrays are stored, so the project's
+safe unpickler reads it.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from dtpp_jax.data.sumo.geometry import sumo_angle_to_yaw
+from dtpp_jax.data.sumo.geometry import sumo_angle_to_yaw, wrap_angle
 from dtpp_jax.data.sumo.recorder import STEP_S, Recording
 
 # SUMO signal characters -> ScenarioNet lane states ('g' = green, must yield; 'u' = red+amber).
@@ -20,10 +29,12 @@ SIGNAL_STATES = {"G": "LANE_STATE_GO", "g": "LANE_STATE_GO", "y": "LANE_STATE_CA
                  "O": "LANE_STATE_UNKNOWN"}
 TRACK_TYPES = {"bicycle": "CYCLIST", "pedestrian": "PEDESTRIAN"}  # everything else: VEHICLE
 EGO_CLASSES = ("passenger",)
+REAR_AXLE_M = 1.461  # box centre to rear axle of nuPlan's vehicle (dtpp_jax.data.scenarionet)
 
 
 class NoEgoError(RuntimeError):
-    """No passenger car was present for the whole recording (no ego can be chosen)."""
+    """No usable recording: no passenger car present for the whole recording (no ego can be
+    chosen), or every attempt of a scenario had a collision or a teleport."""
 
 
 def build_scenario(recording: Recording, map_features: dict, lane_ids: dict, *,
@@ -65,6 +76,8 @@ def _track(object_id: str, log, num_steps: int) -> dict:
     centre = front.copy()
     centre[:, :2] -= 0.5 * log.length * forward  # SUMO reports the front bumper
     velocity = speed[:, None] * forward + lateral[:, None] * left
+    if log.kind == "vehicle" and log.vclass != "bicycle":
+        yaw = kinematic_heading(centre[:, :2], yaw[0], REAR_AXLE_M)
 
     def full(values: np.ndarray, width: int | None) -> np.ndarray:
         shape = (num_steps,) if width is None else (num_steps, width)
@@ -84,6 +97,25 @@ def _track(object_id: str, log, num_steps: int) -> dict:
             "metadata": {"track_length": int(num_steps), "type": track_type,
                          "object_id": object_id, "dataset": "sumo", "sumo_vclass": log.vclass,
                          "sumo_type": log.vtype}}
+
+
+def kinematic_heading(centre: np.ndarray, initial_heading: float, rear_axle_m: float
+                      ) -> np.ndarray:
+    """Headings (T,) rad of a car whose rear axle, `rear_axle_m` behind the box centre, is
+    dragged by the centre path `centre` (T, 2) m: r_t = c_t - b u_t with u_t the unit vector
+    from r_{t-1} to c_t (a standing car keeps its heading). Starts at `initial_heading`."""
+    direction = np.array([np.cos(initial_heading), np.sin(initial_heading)])
+    rear = centre[0] - rear_axle_m * direction
+    headings = np.empty(len(centre))
+    headings[0] = initial_heading
+    for step in range(1, len(centre)):
+        towards = centre[step] - rear
+        distance = np.linalg.norm(towards)
+        if distance > 1e-6:
+            direction = towards / distance
+        rear = centre[step] - rear_axle_m * direction
+        headings[step] = np.arctan2(direction[1], direction[0])
+    return wrap_angle(headings)
 
 
 def _choose_ego(tracks: dict, recording: Recording) -> str:
