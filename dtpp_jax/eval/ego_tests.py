@@ -70,9 +70,11 @@ class EgoTest:
 
 
 def bucket_steps(available: int, max_steps: int = STEP_BUCKETS[0]) -> int:
-    """The largest bucket <= min(available, max_steps), or 0 when none fits."""
-    limit = min(available, max_steps)
-    fitting = [b for b in STEP_BUCKETS if b <= limit]
+    """max_steps when the log has that many steps, else the largest of STEP_BUCKETS that fits
+    in `available` (0 when none does)."""
+    if available >= max_steps:
+        return max_steps
+    fitting = [b for b in STEP_BUCKETS if b <= available]
     return max(fitting) if fitting else 0
 
 

@@ -27,6 +27,9 @@ def test_ego_window_first_long_enough_run_and_buckets():
     assert E.ego_window(np.ones(80, bool), history_steps=H) is None  # 59 < 60 steps
     assert E.ego_window(np.ones(91, bool), history_steps=H) == (20, 70)  # Waymo: 9.1 s
     assert [E.bucket_steps(n) for n in (200, 149, 99, 69, 59)] == [150, 100, 70, 60, 0]
+    assert E.bucket_steps(200, max_steps=40) == 40 and E.bucket_steps(30, max_steps=40) == 0
+    assert E.ego_window(np.ones(101, bool), history_steps=H, min_steps=40,
+                        max_steps=40) == (20, 40)
 
 
 def test_vehicles_are_chosen_by_validity_motion_and_type(road):
