@@ -64,11 +64,14 @@ class MetricsConfig:
     # drivable_area_compliance
     drivable_margin: float = 0.3  # m a corner may stick out
     # driving_direction_compliance
-    direction_window_steps: int = 11  # 1 s window (11 samples)
+    direction_window_steps: int = 11  # increments summed per window (1.1 s at 0.1 s)
     direction_thresholds: tuple[float, float] = (2.0, 6.0)  # m: 1 below the first, 0.5 below the second
     # ego_progress_along_expert_route / ego_is_making_progress
     min_progress: float = 2.0  # m
     making_progress_ratio: float = 0.2
+    # m: a box centre this close to the route centreline is on the route (the route lane's
+    # half width plus one more lane: nuPlan's roadblocks span all parallel lanes)
+    route_corridor: float = 5.25
     # time_to_collision_within_bound
     ttc_horizon_steps: int = 29  # projections at 0.1 .. 2.9 s
     ttc_bound: float = 0.95  # s

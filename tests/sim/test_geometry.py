@@ -112,10 +112,13 @@ def test_savgol_matches_scipy_interp_mode_for_odd_windows(window, order, deriv):
 def test_savgol_is_exact_on_polynomials_of_its_order_even_window():
     t = np.arange(40) * 0.1
     quadratic = 1.0 - 2.0 * t + 0.7 * t ** 2
+    # As scipy: the even window's fit is evaluated half a sample after i in the interior,
+    # at the sample itself in the first and last 4 outputs.
+    at = t + np.where((np.arange(40) >= 4) & (np.arange(40) < 36), 0.05, 0.0)
     np.testing.assert_allclose(savgol.savgol_filter(jnp.asarray(quadratic, jnp.float32), 8, 2),
-                               quadratic, atol=1e-4)
+                               1.0 - 2.0 * at + 0.7 * at ** 2, atol=1e-4)
     np.testing.assert_allclose(savgol.savgol_filter(jnp.asarray(quadratic, jnp.float32), 8, 2,
-                                                    deriv=1, delta=0.1), -2.0 + 1.4 * t, atol=2e-3)
+                                                    deriv=1, delta=0.1), -2.0 + 1.4 * at, atol=2e-3)
     cubic = t ** 3
     np.testing.assert_allclose(savgol.savgol_matrix(40, 5, 3, deriv=2, delta=0.1) @ cubic, 6 * t, atol=1e-2)
     # A window longer than the signal shrinks to it (and still reproduces a line).

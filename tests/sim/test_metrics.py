@@ -157,8 +157,10 @@ def test_speed_limit_compliance_formula():
                                  speed_limit_valid=rb.TIME < 4.0)
     values, _ = _score_pair(over, half_known)
     excess_seconds = 1.0 * np.sum(rb.TIME < 4.0) * rb.DT
+    duration = (rb.T - 1) * rb.DT  # nuPlan: last minus first timestamp
     np.testing.assert_allclose(values["speed_limit_compliance"],
-                               [1 - 2.0 / 2.23, 1 - excess_seconds / (2.23 * rb.T * rb.DT)], rtol=1e-5)
+                               [1 - 2.0 * rb.T * rb.DT / (2.23 * duration),
+                                1 - excess_seconds / (2.23 * duration)], rtol=1e-5)
 
 
 def test_harsh_brake_fails_comfort_while_gentle_driving_passes():

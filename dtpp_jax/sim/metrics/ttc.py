@@ -1,10 +1,14 @@
 """time_to_collision_within_bound: 1 if the time to collision exceeds 0.95 s at every step.
 
-At each step the ego box and the relevant objects move at constant velocity for
-t = 0.1 .. 2.9 s; the first overlap gives the TTC (inf without one). Relevant: valid, not
-overlapping the ego now, and either ahead (within 30 deg of the ego heading) or not behind
-(within 150 deg) while the ego is not within one lane or is in an intersection.
-TTC is inf while the ego speed <= 0.005 m/s and 0 at a step with an at-fault collision.
+As nuPlan: at each step the ego box (centre, moving at the rear-axle speed |v| along its
+heading) and the relevant objects (each moving at its speed |(vx, vy)| along its own
+heading yaw; static objects stand still) are projected at constant velocity for
+t = 0.1 .. 2.9 s; the first overlap gives the TTC (inf without one). Relevant: valid,
+never in contact with the ego up to this step (an object is ignored from its first contact
+on, whoever was at fault), and either ahead (within 30 deg of the ego heading, seen from
+the rear axle) or not behind (within 150 deg) while the ego is not within one lane or its
+rear axle is in an intersection lane.
+TTC is 0 at a step with an at-fault collision, else inf while the ego speed <= 0.005 m/s.
 """
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ import jax.numpy as jnp
 
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.metrics import collisions, ego_geometry, map_queries
-from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
+from dtpp_jax.sim.metrics.containers import STATIC, MetricResult, Rollout
 from dtpp_jax.sim.sim_config import SimConfig
 
 
@@ -21,22 +25,28 @@ def time_to_collision(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
     """(T,) s: TTC per step (inf when none within the horizon)."""
     metrics = cfg.metrics
     boxes = ego_geometry.ego_boxes(rollout, cfg=cfg)  # (T, 5)
-    velocity = ego_geometry.ego_velocity(rollout)  # (T, 2)
+    speed = jnp.abs(rollout.ego[:, 3])
+    velocity = speed[:, None] * geometry.heading_vector(rollout.ego[:, 2])  # (T, 2)
     object_boxes = jnp.swapaxes(ego_geometry.object_boxes(rollout), 0, 1)  # (T, N, 5)
-    object_velocity = jnp.swapaxes(rollout.objects[..., 3:5], 0, 1)  # (T, N, 2)
+    object_speed = jnp.hypot(rollout.objects[..., 3], rollout.objects[..., 4])  # (N, T)
+    object_speed = jnp.where((rollout.object_types == STATIC)[:, None], 0.0, object_speed)
+    object_velocity = jnp.swapaxes(object_speed[..., None]
+                                   * geometry.heading_vector(rollout.objects[..., 2]), 0, 1)
     events = collisions.collision_events(rollout, cfg=cfg)
+    collided = jnp.cumsum(events.overlap, axis=1) > 0  # (N, T): first contact at or before t
+    rear_axle = rollout.ego[:, :2]
     loose = (~ego_geometry.ego_within_one_lane(rollout, cfg=cfg)
-             | map_queries.in_intersection(boxes[:, :2], rollout.map))
+             | map_queries.in_intersection(rear_axle, rollout.map))
     angle = jax.vmap(jax.vmap(geometry.angle_between, in_axes=(None, 0)))(
-        boxes[:, 2], object_boxes[..., :2] - boxes[:, None, :2])  # (T, N)
+        rollout.ego[:, 2], object_boxes[..., :2] - rear_axle[:, None])  # (T, N)
     ahead = angle < jnp.deg2rad(metrics.ttc_ahead_deg)
     not_behind = angle <= jnp.deg2rad(metrics.ttc_behind_deg)
-    relevant = (rollout.objects_valid.T & ~events.overlap.T
+    relevant = (rollout.objects_valid.T & ~collided.T
                 & (ahead | (not_behind & loose[:, None])))
     times = metrics.dt * jnp.arange(1, metrics.ttc_horizon_steps + 1, dtype=jnp.float32)  # (K,)
     first = jax.vmap(_first_overlap_time, in_axes=(0, 0, 0, 0, 0, None))(
         boxes, velocity, object_boxes, object_velocity, relevant, times)
-    moving = jnp.abs(rollout.ego[:, 3]) > metrics.ttc_stopped_speed
+    moving = speed > metrics.ttc_stopped_speed
     ttc = jnp.where(moving, first, jnp.inf)
     return jnp.where(jnp.any(events.at_fault, axis=0), 0.0, ttc)
 
