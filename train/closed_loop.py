@@ -81,10 +81,8 @@ def scenario_inputs(data_dir: str | Path) -> list[Path]:
 
 
 def _other_readers() -> list:
-    try:  # TEMPORARY until the readers land
-        from dtpp_jax.data import argoverse2, commonroad
-    except ImportError:
-        return []
+    from dtpp_jax.data import argoverse2, commonroad
+
     return [commonroad, argoverse2]
 
 
@@ -114,7 +112,7 @@ def load_worlds(data_dir: str | Path, *, cfg: Config, num_steps: int, max_scenes
             break
         try:
             prep = sn.prepare_scenario(load_scenario_any(file), source=str(file))
-        except (ValueError, KeyError, TypeError, IndexError, OSError) as err:
+        except (ValueError, KeyError, TypeError, IndexError, OSError, ImportError) as err:
             failures.append((str(file), f"{type(err).__name__}: {err}"))
             continue
         tests, reason = ego_tests.select_egos(
@@ -155,7 +153,7 @@ def load_listed(list_file: str | Path, data_dir: str | Path, *, cfg: Config,
                                          ego_id=item["ego_id"], is_sdc=item["is_sdc"],
                                          t0=int(item["t0"]), steps=int(item["steps"]))
                 entries.append(_entry(prep, test, cfg, world_cfg))
-        except (ValueError, KeyError, TypeError, IndexError, OSError) as err:
+        except (ValueError, KeyError, TypeError, IndexError, OSError, ImportError) as err:
             failures.append((str(file), f"{type(err).__name__}: {err}"))
     return entries, failures
 
