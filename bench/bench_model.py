@@ -1,18 +1,18 @@
 """Model latency on this machine: jitted encode, decode + cost for stage 1 (T=30) and
-stage 2 (T=80), M=30 branches, float32 and bfloat16, `reference` and `cpu` presets.
+stage 2 (T=80), M=30 branches, per preset, compute dtype and kernel set.
 
     .venv/bin/python -m bench.bench_model [--repeats 7] [--presets reference,cpu]
+        [--dtypes auto,float32,bfloat16] [--kernels auto,reference,xla_cpu]
 
-Prints one JSON object: milliseconds (median over repeats, after a warm-up call) per
-preset and dtype, plus their sum `model_step_ms` (encode + both stages: the model's share
-of one planning step).
+Prints one JSON object: the machine (CPU model, its flags of interest, what 'auto' picks
+here), then milliseconds (median over repeats, after a warm-up call) per
+preset/dtype/kernels, with the resolved dtype and kernel set, plus their sum
+`model_step_ms` (encode + both stages: the model's share of one planning step).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 
@@ -23,6 +23,8 @@ import numpy as np
 import configs
 from dtpp_jax import config as config_lib
 from dtpp_jax import model
+from bench.common import machine, print_machine
+from dtpp_jax.model.kernels import resolve_config
 from dtpp_jax.scene import Scene
 from train.allocator import use_tcmalloc
 
@@ -56,8 +58,9 @@ def median_ms(fn, *args, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_preset(name: str, dtype: str, repeats: int, branches: int = 30) -> dict:
-    cfg = config_lib.replace(configs.load(name), **{"model.compute_dtype": dtype})
+def bench_preset(name: str, dtype: str, kernels: str, repeats: int, branches: int = 30) -> dict:
+    cfg = resolve_config(config_lib.replace(configs.load(name), **{
+        "model.compute_dtype": dtype, "model.kernels": kernels}))
     params = model.init_params(jax.random.PRNGKey(0), cfg)
     scene = jax.tree_util.tree_map(jnp.asarray, synthetic_scene(cfg))
     encode = jax.jit(lambda p, s: model.encode(p, s, cfg=cfg))
@@ -70,7 +73,8 @@ def bench_preset(name: str, dtype: str, repeats: int, branches: int = 30) -> dic
     stage_fn = jax.jit(stage)
     rng = np.random.default_rng(1)
     valid = jnp.ones((branches,), bool)
-    out = {"params": model.count_params(params),
+    out = {"compute_dtype": cfg.model.compute_dtype, "kernels": cfg.model.kernels,
+           "params": model.count_params(params),
            "encode_ms": median_ms(encode, params, scene, repeats=repeats)}
     for label, steps in (("stage1", 30), ("stage2", 80)):
         tree = jnp.asarray(rng.normal(size=(branches, steps, 6)).astype(np.float32))
@@ -85,14 +89,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--presets", default="reference,cpu")
-    parser.add_argument("--dtypes", default="float32,bfloat16")
+    parser.add_argument("--dtypes", default="auto,float32,bfloat16")
+    parser.add_argument("--kernels", default="auto")
     args = parser.parse_args()
-    results = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
-               "machine": platform.processor() or platform.machine(), "repeats": args.repeats,
-               "branches": 30, "results": {}}
+    facts = machine()
+    print_machine(facts)
+    results = {"machine": facts, "repeats": args.repeats, "branches": 30, "results": {}}
     for name in args.presets.split(","):
         for dtype in args.dtypes.split(","):
-            results["results"][f"{name}/{dtype}"] = bench_preset(name, dtype, args.repeats)
+            for kernels in args.kernels.split(","):
+                results["results"][f"{name}/{dtype}/{kernels}"] = bench_preset(
+                    name, dtype, kernels, args.repeats)
     print(json.dumps(results, indent=1))
 
 

@@ -183,7 +183,9 @@ def main(argv=None) -> None:
     for name, dtype, xla, cfg in config_sweep(args.configs, args.dtypes, args.xla):
         params = model.init_params(jax.random.PRNGKey(0), cfg)
         scene = bench_scene(cfg)
-        run = {"config": name, "compute_dtype": dtype, "xla": xla,
+        run = {"config": name, "compute_dtype": dtype,
+               "resolved_compute_dtype": cfg.model.compute_dtype,
+               "kernels": cfg.model.kernels, "xla": xla,
                "params": model.count_params(params),
                "latency_batch1": stage_timings(cfg, params, scene, args.repeats, xla, calls,
                                                f"{name}/{dtype}/{xla}"),

@@ -161,7 +161,9 @@ def main(argv=None) -> None:
         cfg = replace(cfg, **overrides)
         for devices in device_counts:
             label = f"{name}/{dtype}/{xla}" + (f"/{devices} devices" if devices > 1 else "")
-            run = {"config": name, "compute_dtype": dtype, "overrides": overrides,
+            run = {"config": name, "compute_dtype": dtype,
+                   "resolved_compute_dtype": cfg.model.compute_dtype,
+                   "kernels": cfg.model.kernels, "overrides": overrides,
                    **step_timing(cfg, args.batch, args.repeats, xla, calls, label, devices)}
             result["runs"].append(run)
             print(f"{label}: train step {run['median_ms']:.0f} ms "

@@ -13,6 +13,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from dtpp_jax.model.kernels import describe as describe_auto
 from train.allocator import loaded_allocator
 
 
@@ -67,19 +68,26 @@ def print_interleaved(timings: dict, decimals: int) -> None:
 
 
 def machine() -> dict:
-    """What the numbers were measured on."""
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f
-                        if line.startswith("model name")), "")
-    except OSError:
-        pass
+    """What the numbers were measured on: the CPU model and its flags of interest, what the
+    model's 'auto' settings resolve to here (compute dtype and why, kernel set), cores,
+    software, devices, load and allocator."""
+    auto = describe_auto()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
-            "python": sys.version.split()[0], "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()], "loadavg": load,
+    return {"cpu": auto["cpu_model"], "cpu_flags": auto["cpu_flags"],
+            "auto_compute_dtype": auto["compute_dtype"],
+            "auto_compute_dtype_reason": auto["compute_dtype_reason"],
+            "auto_kernels": auto["kernels"], "cores": os.cpu_count(),
+            "platform": platform.platform(), "python": sys.version.split()[0],
+            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()], "loadavg": load,
             "allocator": loaded_allocator()}
+
+
+def print_machine(facts: dict) -> None:
+    """One line to stderr: the CPU, its flags of interest and the dtype 'auto' chose."""
+    print(f"cpu: {facts['cpu'] or 'unknown'}; flags: {' '.join(facts['cpu_flags']) or 'none'};"
+          f" auto compute dtype: {facts['auto_compute_dtype']} "
+          f"({facts['auto_compute_dtype_reason']}); auto kernels: {facts['auto_kernels']}",
+          file=sys.stderr, flush=True)
 
 
 def matmul_peak(dtype=jnp.float32, *, shape=(2048, 2048, 2048), repeats: int = 5) -> dict:
@@ -94,23 +102,27 @@ def matmul_peak(dtype=jnp.float32, *, shape=(2048, 2048, 2048), repeats: int = 5
 
 
 def result_header() -> dict:
-    """The start of a benchmark's JSON: the machine, its f32/bf16 matmul peak measured now,
-    and an empty "runs" list."""
-    return {"machine": machine(), "matmul_peak": [matmul_peak(jnp.float32),
-                                                  matmul_peak(jnp.bfloat16)], "runs": []}
+    """The start of a benchmark's JSON: the machine (printed to stderr too), its f32/bf16
+    matmul peak measured now, and an empty "runs" list."""
+    facts = machine()
+    print_machine(facts)
+    return {"machine": facts, "matmul_peak": [matmul_peak(jnp.float32),
+                                              matmul_peak(jnp.bfloat16)], "runs": []}
 
 
 def config_sweep(config_names: str, dtypes: str, xla_presets: str):
     """Yield (config name, compute dtype, XLA preset, Config) over the comma-separated lists,
-    the Config loaded from configs/ with model.compute_dtype set."""
+    the Config loaded from configs/ with model.compute_dtype set ('auto' allowed: the
+    Config holds the resolved dtype)."""
     import configs
     from dtpp_jax.config import replace
+    from dtpp_jax.model.kernels import resolve_config
 
     for name in config_names.split(","):
         for dtype in dtypes.split(","):
             for xla in xla_presets.split(","):
-                yield name, dtype, xla, replace(configs.load(name),
-                                                **{"model.compute_dtype": dtype})
+                cfg = replace(configs.load(name), **{"model.compute_dtype": dtype})
+                yield name, dtype, xla, resolve_config(cfg)
 
 
 def emit(result: dict, path: str | None = None) -> None:

@@ -1,4 +1,9 @@
-"""Named experiment presets; each module exposes get_config() -> dtpp_jax.config.Config."""
+"""Named experiment presets; each module exposes get_config() -> dtpp_jax.config.Config.
+
+`load` resolves the model's 'auto' settings (compute dtype, kernel set) for this machine
+(dtpp_jax.model.kernels.auto), so the config it returns, and the one saved beside a
+checkpoint, names what actually ran.
+"""
 import importlib
 import importlib.util
 from pathlib import Path
@@ -7,7 +12,14 @@ PRESETS = ("paper", "reference", "cpu", "tiny")
 
 
 def load(name_or_path: str):
-    """Config from a preset name ('cpu') or a file path ('configs/cpu.py')."""
+    """Config from a preset name ('cpu') or a file path ('configs/cpu.py'), with
+    model.compute_dtype and model.kernels 'auto' resolved on this host."""
+    from dtpp_jax.model.kernels import resolve_config
+
+    return resolve_config(_get_config(name_or_path))
+
+
+def _get_config(name_or_path: str):
     if name_or_path in PRESETS:
         return importlib.import_module(f"configs.{name_or_path}").get_config()
     path = Path(name_or_path)

@@ -11,10 +11,9 @@ def get_config() -> Config:
                           cost_weights="context", num_latent_features=5,
                           learned_collision_weight=True, axis_attention=False,
                           interaction_dim=128,
-                          # bf16 matmuls (f32 accumulation, f32 params and losses): a step
-                          # of 16 took 3.2 s vs 3.5 s (f32) with tcmalloc on the 2-core AMX
-                          # machine (4.3 vs 3.8 s with glibc's malloc).
-                          compute_dtype="bfloat16"),
+                          # bf16 matmuls (f32 accumulation, f32 params and losses) where the
+                          # CPU runs them faster (AMX), else f32: dtpp_jax.model.kernels.auto.
+                          compute_dtype="auto", kernels="auto"),
         loss=LossConfig(stage2_weight=0.2, irl_weight=0.5, aux_weight=0.1, cost_weight_reg=0.01),
         optim=OptimConfig(learning_rate=5e-4, decay_start_epochs=0, decay_every_epochs=5,
                           epochs=30, batch_size=16),

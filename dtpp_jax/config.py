@@ -38,7 +38,7 @@ class ModelConfig:
     dropout: float = 0.1
     # Dropout on the decoder's attention weights (the reference's nn.MultiheadAttention does
     # it). Off, dropout on the FFN and block outputs stays; the training step's speed does not
-    # depend on it (the weights are built once either way, see model.dropped_attention).
+    # depend on it (the weights are built once either way: dropped_scene_attention).
     attention_dropout: bool = True
     lstm_layers: int = 2
     map_mlp_dims: tuple[int, ...] = (64, 128)  # point MLP hidden widths; last layer is `dim`
@@ -59,11 +59,23 @@ class ModelConfig:
     learned_collision_weight: bool = False  # paper: learned; code: fixed
     collision_weight: float = 10.0  # used when not learned
     collision_scale: float = 0.2  # exp(-scale * d^2)
-    # Matmul dtype: 'float32' or 'bfloat16' (f32 accumulation; softmax/norm/losses stay f32).
+    # Matmul operand dtype: 'float32', 'bfloat16' (f32 accumulation; softmax, norms and
+    # losses stay f32) or 'auto' (bf16 only where the CPU runs bf16 matmuls faster).
     compute_dtype: str = "float32"
+    # Kernel set (dtpp_jax.model.kernels): 'reference' (plain jnp, autodiff), 'xla_cpu'
+    # (hand-written reverse rules tuned for XLA:CPU) or 'auto' (the tuned set where it was
+    # measured to win). 'auto' is resolved on the host (configs.load, model construction).
+    kernels: str = "auto"
     # Mask value for attention logits; additive -1e9 in f32 reproduces the reference's
     # uniform attention on fully masked rows.
     mask_value: float = -1e9
+
+    def __post_init__(self):
+        for key, allowed in (("compute_dtype", ("auto", "float32", "bfloat16")),
+                             ("kernels", ("auto", "reference", "xla_cpu"))):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"model.{key} must be one of {allowed}, "
+                                 f"got {getattr(self, key)!r}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -91,6 +103,12 @@ class PlannerConfig:
     default_speed_limit: float = 15.0  # m/s, offline (13 m/s online)
     # Reproduce the reference's wrap-around for negative arc-length indices.
     wrap_negative_index: bool = False
+    # Closed-loop continuity (docs/closed_loop.md): each branch pays this weight x its mean
+    # distance (m) to the previous step's plan; 0 (off) keeps the reference's choices.
+    switching_weight: float = 0.0
+    # The safe plan without a usable branch: brake at this rate (m/s^2) to a stop along the
+    # best path (planner.fallback).
+    fallback_decel: float = 2.0
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

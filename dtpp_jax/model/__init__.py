@@ -4,6 +4,9 @@
     enc = encode(params, scene, cfg=cfg)      # tokens (N, D), token_valid (N,)
     pred = decode(params, enc, scene, tree, branch_valid, cfg=cfg)   # (M, A_pred, T, 3)
     out = branch_cost(params, enc, scene, tree, pred, branch_valid, cfg=cfg)  # scores (M,)
+
+The heavy arithmetic runs through the kernel set cfg.model.kernels selects
+(dtpp_jax.model.kernels: 'reference' plain jnp, 'xla_cpu' tuned reverse rules, 'auto').
 """
 from dtpp_jax.model.api import (CostOutput, Encoding, TreeScores, branch_cost, branch_validity,
                                 count_params, decode, decode_intermediates, ego_head, encode,

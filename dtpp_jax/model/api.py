@@ -18,6 +18,7 @@ from dtpp_jax.model.cost import (CostNet, collision_feature, cost_from_features,
                                  interaction_motion)
 from dtpp_jax.model.decoder import Decoder, EgoHead
 from dtpp_jax.model.initialization import initialise
+from dtpp_jax.model.kernels import resolve_model_config
 from dtpp_jax.model.encoder import Encoder, sinusoidal_encoding, token_validity, zeroed_inputs
 
 
@@ -58,7 +59,8 @@ class TreeScores:
 
 
 def _modules(cfg: Config):
-    m = cfg.model
+    """The four modules, built from the model config with 'auto' resolved on the host."""
+    m = resolve_model_config(cfg.model)
     return (Encoder(m), Decoder(m), EgoHead(m, steps=cfg.scene.future_steps), CostNet(m))
 
 

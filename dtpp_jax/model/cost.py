@@ -10,16 +10,13 @@ Features over the stage horizon T (the tree's first T steps, dt = 0.1 s):
 """
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
-from dtpp_jax.model.dense_grad import weight_gradient
-from dtpp_jax.model.layers import (MLP, PartsLinear, add_last, dtype_of, einsum, matmul,
-                                   torch_uniform)
+from dtpp_jax.model.kernels import Numerics, numerics_for
+from dtpp_jax.model.layers import MLP, PartsLinear, add_last, torch_uniform
 
 EGO_FEATURE_NAMES = ("speed", "acceleration", "jerk", "lateral_acceleration")
 
@@ -98,92 +95,22 @@ def cost_from_features(ego_feats, latent_feats, collision, weights, collision_we
     return linear + collision_weight * collision
 
 
-def _max_pooled_forward(x, kernel, compute_dtype):
-    projected = matmul(x, kernel, compute_dtype)
-    # Keeps XLA:CPU from fusing the reduction into the matmul (3-4x slower when fused).
-    projected = jax.lax.optimization_barrier(projected)
-    return jnp.max(projected, axis=1), jnp.argmax(projected, axis=1).astype(jnp.int32)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def max_pooled_matmul(x, kernel, compute_dtype=jnp.float32):
-    """max over axis 1 of x @ kernel: x (M, A, T, F), kernel (F, I) -> (M, T, I) float32.
-
-    Custom gradient: the cotangent goes to the first maximising row (autodiff would split
-    exact ties). The only ties here are the identical rows of invalid agents (relu(bias) of
-    the layer below, as their inputs are zeroed): the kernel gradient is the same, and the
-    rows' cotangents reach the same parameters through identical paths, so every parameter
-    gradient equals autodiff's. Written out (an einsum for x, dense_grad.weight_gradient
-    for the kernel, folded over a vmapped batch), it avoids the (M*A*T, I) transpose copy
-    that XLA:CPU builds for the autodiff backward. Being a custom_vjp,
-    reverse mode only: jax.grad, jax.jacrev and reverse-over-reverse work; forward mode
-    (jax.jvp, jax.jacfwd, jax.hessian = jacfwd of jacrev) through the cost network does not.
-    """
-    return _max_pooled_forward(x, kernel, compute_dtype)[0]
-
-
-def _max_pooled_fwd(x, kernel, compute_dtype):
-    out, winner = _max_pooled_forward(x, kernel, compute_dtype)
-    return out, (x, kernel, winner)
-
-
-def _max_pooled_bwd(compute_dtype, residuals, g):
-    x, kernel, winner = residuals
-    rows = jax.lax.broadcasted_iota(jnp.int32, (1, x.shape[1], 1, 1), 1)
-    spread = jnp.where(rows == winner[:, None], g[:, None], 0.0)  # (M, A, T, I)
-    grad_kernel = weight_gradient(x.astype(compute_dtype), spread.astype(compute_dtype), kernel)
-    grad_x = einsum("mati,fi->matf", spread, kernel, compute_dtype)
-    return grad_x.astype(x.dtype), grad_kernel.astype(kernel.dtype)
-
-
-max_pooled_matmul.defvjp(_max_pooled_fwd, _max_pooled_bwd)
-
-
-def mean_over_steps(x):
-    """Mean over axis 1 of x (M, T, I) -> (M, I), summed as a chain of T slice additions.
-
-    Why: XLA:CPU's reduction over a non-minor axis of this shape is erratic: the same
-    (30, 10, 80, 256) max-then-mean took 0.8-1.0 ms or 3.6 ms depending on the compiler
-    options (and 3.6 ms for a transposed minor-axis mean); the slice chain fuses into one
-    pass and took 0.9 ms under every option tried. The gradient is the plain mean's.
-    """
-    return _chained_mean(x, x.shape[1])
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _chained_mean(x, steps: int):
-    x = jax.lax.optimization_barrier(x)  # keeps the producer's reduction out of the chain
-    total = x[:, 0]
-    for step in range(1, steps):
-        total = total + x[:, step]
-    return total * (1.0 / steps)
-
-
-def _chained_mean_fwd(x, steps):
-    return _chained_mean(x, steps), None
-
-
-def _chained_mean_bwd(steps, _, g):
-    return (jnp.broadcast_to(g[:, None] * (1.0 / steps), (g.shape[0], steps) + g.shape[1:]),)
-
-
-_chained_mean.defvjp(_chained_mean_fwd, _chained_mean_bwd)
-
-
 class MaxPooledLinear(nn.Module):
     """max over axis 1 of (x @ W + b), computed as max(x @ W) + b (exact: adding a constant
-    is monotone). __call__(x (M, A, T, F)) -> (M, T, features). Params as Linear.
+    is monotone) by the kernel set's max_pooled_matmul. __call__(x (M, A, T, F)) ->
+    (M, T, features). Params as Linear.
     """
 
     features: int
-    compute_dtype: str = "float32"
+    numerics: Numerics = Numerics()
 
     @nn.compact
     def __call__(self, x):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
         bias = self.param("bias", torch_uniform(fan_in), (self.features,))
-        return add_last(max_pooled_matmul(x, kernel, dtype_of(self.compute_dtype)), bias)
+        pooled = self.numerics.ops.max_pooled_matmul(x, kernel, self.numerics.dtype)
+        return add_last(pooled, bias)
 
 
 class CostNet(nn.Module):
@@ -200,16 +127,16 @@ class CostNet(nn.Module):
 
     @nn.compact
     def __call__(self, motion, attributes, agent_valid, weight_input):
-        c = self.cfg
+        c, n = self.cfg, numerics_for(self.cfg)
         keep = agent_valid.astype(motion.dtype)
-        hidden = PartsLinear(c.cost_hidden, c.compute_dtype, name="interaction_encoder_0")(
+        hidden = PartsLinear(c.cost_hidden, n, name="interaction_encoder_0")(
             [motion * keep[None, :, None, None], (attributes * keep[:, None])[None, :, None, :]])
-        per_step = MaxPooledLinear(c.interaction_dim, c.compute_dtype,
+        per_step = MaxPooledLinear(c.interaction_dim, n,
                                    name="interaction_encoder_1")(jax.nn.relu(hidden))  # (M, T, I)
-        pooled = mean_over_steps(per_step)  # (after the max over agents) mean over time
-        latent = jax.nn.sigmoid(MLP((c.cost_hidden, c.num_latent_features), "elu",
-                                    c.compute_dtype, name="interaction_decoder")(pooled))
-        raw = MLP((c.cost_hidden, num_cost_weights(cfg=c)), "elu", c.compute_dtype,
+        pooled = n.ops.mean_over_steps(per_step)  # (after the max over agents) mean over time
+        latent = jax.nn.sigmoid(MLP((c.cost_hidden, c.num_latent_features), "elu", n,
+                                    name="interaction_decoder")(pooled))
+        raw = MLP((c.cost_hidden, num_cost_weights(cfg=c)), "elu", n,
                   name="weights_mlp")(weight_input)
         return latent, softplus(raw)
 

@@ -18,9 +18,10 @@ from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
 from dtpp_jax.model.attention import CrossAttentionBlock, SelfAttentionLayer, masked_softmax
-from dtpp_jax.model.dense_grad import batched_matmul, kept_transpose
-from dtpp_jax.model.dropped_attention import dropped_scene_attention
-from dtpp_jax.model.layers import MLP, Linear, PartsLinear, dtype_of, einsum, normal_init
+from dtpp_jax.model.kernels import numerics_for
+from dtpp_jax.model.kernels.common import cast_einsum as einsum
+from dtpp_jax.model.kernels.reference import scene_attention_mix, scene_attention_weights
+from dtpp_jax.model.layers import MLP, Linear, PartsLinear, normal_init
 
 
 def time_token_count(steps: int, *, cfg: ModelConfig) -> int:
@@ -46,30 +47,13 @@ def scene_attention_probs(q_agent, q_tree, keys, *, scene_valid, branch_valid, m
     q_agent (A, H, dh), q_tree (M, n, H, dh), keys (N, H, dh); logits are the sum of the
     two parts' logits (the query projection is linear). A query attends to valid scene
     tokens if its branch is valid; invalid branches get uniform weights.
-    Returns (H, A, M, n, N) float32 (heads first, so the value mix is one batched matmul).
-    With scene_attention_mix, the plain form that the model's two kernels
-    (factorised_scene_attention, dropped_attention.dropped_scene_attention) are tested against.
+    Returns (H, A, M, n, N) float32 (heads first). With scene_attention_mix
+    (kernels.reference), the plain form that factorised_scene_attention and the kernel sets'
+    dropped_scene_attention are tested against.
     """
     agent_logits, tree_logits = scene_attention_logits(q_agent, q_tree, keys, compute_dtype)
-    logits = agent_logits[:, :, None, None] + tree_logits[:, None]
-    mask = branch_valid[None, None, :, None, None] & scene_valid[None, None, None, None, :]
-    return masked_softmax(logits, mask, mask_value)
-
-
-def scene_attention_mix(probs, values, compute_dtype=jnp.float32):
-    """probs (H, A, M, n, N) x values (N, H, dh) -> (A, M, n, H, dh)."""
-    heads, agents, branches, steps, keys = probs.shape
-    flat = jnp.reshape(probs, (heads, agents * branches * steps, keys))
-    if compute_dtype == jnp.bfloat16:
-        # Canonical dots for the bfloat16 matmul library, forward and backward (see
-        # dense_grad.batched_matmul); the einsum's are float32 dots on converted copies of
-        # the (H, A*M*n, N) weights, and so is the forward dot when XLA folds the values'
-        # transpose into it (hence the kept copy).
-        by_head = kept_transpose(values, (1, 0, 2))  # (H, N, dh)
-        mixed = jnp.transpose(batched_matmul(flat, by_head, compute_dtype), (1, 0, 2))
-    else:
-        mixed = einsum("hqk,hkd->qhd", flat, jnp.transpose(values, (1, 0, 2)), compute_dtype)
-    return jnp.reshape(mixed, (agents, branches, steps, heads, values.shape[-1]))
+    return scene_attention_weights(agent_logits, tree_logits, scene_valid, branch_valid,
+                                   mask_value=mask_value)
 
 
 def factorised_scene_attention(q_agent, q_tree, keys, values, *, scene_valid, branch_valid,
@@ -138,7 +122,7 @@ class AxisAttention(nn.Module):
         c = self.cfg
         agents, branches, steps, dim = x.shape
         layer = lambda name: SelfAttentionLayer(c.num_heads, c.ff_dim, c.dropout,  # noqa: E731
-                                                c.compute_dtype, c.mask_value, name=name)
+                                                numerics_for(c), c.mask_value, name=name)
         by_agent = jnp.reshape(jnp.transpose(x, (1, 2, 0, 3)), (branches * steps, agents, dim))
         agent_keys = jnp.broadcast_to(agent_valid[None], (branches * steps, agents))
         by_agent = layer("agent_axis")(by_agent, agent_keys, deterministic)
@@ -162,10 +146,9 @@ class TrajectoryHead(nn.Module):
 
     @nn.compact
     def __call__(self, scene_out, ego_out):
-        c = self.cfg
-        hidden = PartsLinear(c.traj_decoder_hidden, c.compute_dtype, name="layer_0")(
-            [scene_out, ego_out])
-        return Linear(c.steps_per_token * 3, c.compute_dtype, name="layer_1")(jax.nn.elu(hidden))
+        c, n = self.cfg, numerics_for(self.cfg)
+        hidden = PartsLinear(c.traj_decoder_hidden, n, name="layer_0")([scene_out, ego_out])
+        return Linear(c.steps_per_token * 3, n, name="layer_1")(jax.nn.elu(hidden))
 
 
 class Decoder(nn.Module):
@@ -181,11 +164,11 @@ class Decoder(nn.Module):
     @nn.compact
     def __call__(self, agent_tokens, agent_pose, agent_valid, scene_tokens, scene_valid,
                  ego_tree, branch_valid, deterministic: bool = True):
-        c = self.cfg
-        cdt = dtype_of(c.compute_dtype)
+        c, n = self.cfg, numerics_for(self.cfg)
+        cdt = n.dtype
         branches, steps, _ = ego_tree.shape
         tokens = time_token_count(steps, cfg=c)
-        step_features = MLP((c.ego_step_hidden, c.dim), "relu", c.compute_dtype,
+        step_features = MLP((c.ego_step_hidden, c.dim), "relu", n,
                             name="ego_step_mlp")(ego_tree)  # (M, T, D)
         time_tokens = jnp.max(jnp.reshape(step_features, (branches, tokens, c.steps_per_token,
                                                           c.dim)), axis=2)  # (M, n, D)
@@ -197,21 +180,19 @@ class Decoder(nn.Module):
         self.sow("intermediates", "ego_condition_kv", time_tokens)
 
         def block(name):
-            return CrossAttentionBlock(c.num_heads, c.ff_dim, c.dropout, c.compute_dtype,
-                                       name=name)
+            return CrossAttentionBlock(c.num_heads, c.ff_dim, c.dropout, n, name=name)
 
         def attend_scene(qa, qt, k, v, weights_dropout, deterministic):
             if deterministic:
                 # The factorised form never builds the (A, M, n, H, N) weights (planning).
                 return factorised_scene_attention(qa, qt, k, v, scene_valid=scene_valid,
                                                   branch_valid=branch_valid, compute_dtype=cdt)
-            # Training builds them once, from the same factorisation, and has a reverse rule
-            # of its own (dropped_attention); with the weights' dropout off it is still the
-            # faster gradient (bf16 reference step: autodiff of the factorised form x1.04).
+            # Training builds them once (they are dropped out); at rate 0 too, so that the
+            # training gradient is the kernel set's whether or not the weights' dropout is on.
             rate = weights_dropout.rate if c.attention_dropout else 0.0
             words = weights_dropout.words() if rate > 0.0 else jnp.zeros((2,), jnp.uint32)
             agent_logits, tree_logits = scene_attention_logits(qa, qt, k, compute_dtype=cdt)
-            return dropped_scene_attention(
+            return n.ops.dropped_scene_attention(
                 agent_logits, tree_logits, v, scene_valid, branch_valid, words,
                 rate=rate, mask_value=c.mask_value, compute_dtype=cdt)
 
@@ -267,6 +248,11 @@ class EgoHead(nn.Module):
 
     @nn.compact
     def __call__(self, ego_token):
-        out = MLP((self.cfg.dim, self.steps * 3), "elu", self.cfg.compute_dtype,
+        out = MLP((self.cfg.dim, self.steps * 3), "elu", numerics_for(self.cfg),
                   name="mlp")(ego_token)
         return jnp.reshape(out, (self.steps, 3))
+
+
+__all__ = ["AxisAttention", "Decoder", "EgoHead", "TrajectoryHead", "branch_causal_probs",
+           "factorised_scene_attention", "scene_attention_logits", "scene_attention_mix",
+           "scene_attention_probs", "time_token_count"]

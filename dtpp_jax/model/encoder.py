@@ -16,6 +16,7 @@ from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
 from dtpp_jax.model.attention import SelfAttentionLayer
+from dtpp_jax.model.kernels import Numerics, numerics_for
 from dtpp_jax.model.layers import MLP
 from dtpp_jax.model.lstm import LSTMWeights, run_lstms
 
@@ -61,12 +62,12 @@ class MapEncoder(nn.Module):
     hidden: tuple
     dim: int
     chunk: int
-    compute_dtype: str = "float32"
+    numerics: Numerics = Numerics()
 
     @nn.compact
     def __call__(self, points, encoding):
         num, count, _ = points.shape
-        features = MLP(tuple(self.hidden) + (self.dim,), "relu", self.compute_dtype,
+        features = MLP(tuple(self.hidden) + (self.dim,), "relu", self.numerics,
                        name="point_net")(points)
         features = features + encoding[None]
         features = jnp.reshape(features, (num, count // self.chunk, self.chunk, self.dim))
@@ -87,15 +88,15 @@ class Encoder(nn.Module):
     @nn.compact
     def __call__(self, ego_past, agents_past, lanes, crosswalks, lane_pe, crosswalk_pe,
                  token_valid, deterministic: bool = True):
-        c = self.cfg
+        c, n = self.cfg, numerics_for(self.cfg)
         ego_weights = LSTMWeights(ego_past.shape[-1], c.dim, c.lstm_layers, name="ego_lstm")()
         agent_weights = LSTMWeights(agents_past.shape[-1], c.dim, c.lstm_layers,
                                     name="agent_lstm")()
         ego, agents = run_lstms([ego_weights, agent_weights], [ego_past[None], agents_past],
-                                compute_dtype=c.compute_dtype)
-        lane_tokens = MapEncoder(c.map_mlp_dims, c.dim, c.map_chunk, c.compute_dtype,
+                                numerics=n)
+        lane_tokens = MapEncoder(c.map_mlp_dims, c.dim, c.map_chunk, n,
                                  name="lane_encoder")(lanes, lane_pe)
-        crosswalk_tokens = MapEncoder(c.map_mlp_dims, c.dim, c.map_chunk, c.compute_dtype,
+        crosswalk_tokens = MapEncoder(c.map_mlp_dims, c.dim, c.map_chunk, n,
                                       name="crosswalk_encoder")(crosswalks, crosswalk_pe)
         for name, value in (("ego_encoding", ego[0]), ("agent_encodings", agents),
                             ("lane_encoding", lane_tokens),
@@ -103,7 +104,7 @@ class Encoder(nn.Module):
             self.sow("intermediates", name, value)
         x = jnp.concatenate([ego, agents, lane_tokens, crosswalk_tokens], axis=0)[None]
         for layer in range(c.encoder_layers):
-            x = SelfAttentionLayer(c.num_heads, c.ff_dim, c.dropout, c.compute_dtype,
+            x = SelfAttentionLayer(c.num_heads, c.ff_dim, c.dropout, n,
                                    c.mask_value, name=f"fusion_{layer}")(
                 x, token_valid[None], deterministic)
             self.sow("intermediates", f"fusion_layer{layer}_output", x[0])

@@ -1,9 +1,10 @@
 """Basic layers shared by the encoder, decoder and cost: Linear, PartsLinear, LayerNorm, MLP,
 FFN.
 
-Every matmul goes through `matmul`/`einsum` so that `compute_dtype='bfloat16'` runs it in
-bfloat16 with float32 accumulation; biases, normalisation and activations stay float32.
-Parameters are always float32. Linear kernels are (in, out): y = x @ W + b.
+Every layer takes a resolved `numerics` (dtpp_jax.model.kernels.Numerics): its matmuls run
+through the kernel set's functions on operands of the compute dtype with float32
+accumulation; biases, normalisation and activations stay float32. Parameters are always
+float32. Linear kernels are (in, out): y = x @ W + b.
 """
 from __future__ import annotations
 
@@ -15,34 +16,20 @@ import numpy as np
 from flax import linen as nn
 
 from dtpp_jax.model.broadcast import along_last
-from dtpp_jax.model.dense_grad import dense
 from dtpp_jax.model.dropout import dropout_words
-from dtpp_jax.model.ffn import feed_forward, gelu
-from dtpp_jax.model.norm import layer_norm
+from dtpp_jax.model.kernels import Numerics
+from dtpp_jax.model.kernels.common import cast_einsum, gelu
 
 
-
-def dtype_of(name: str):
-    """The jnp dtype for a config string ('float32' or 'bfloat16')."""
-    if name not in ("float32", "bfloat16"):
-        raise ValueError(f"cfg.model.compute_dtype must be 'float32' or 'bfloat16', got {name!r}")
-    return jnp.float32 if name == "float32" else jnp.bfloat16
+def matmul(x, w, numerics: Numerics):
+    """x (..., K) @ w (K, N) -> (..., N) float32 with the kernel set's dense (operands in the
+    compute dtype). `w` is a weight, shared across a vmapped batch."""
+    return numerics.ops.dense(x, w, numerics.dtype)
 
 
-def matmul(x, w, compute_dtype=jnp.float32):
-    """x (..., K) @ w (K, N) -> (..., N) float32, operands cast to `compute_dtype`.
-
-    `w` is a weight (shared across a vmapped batch); the backward pass is dense_grad's
-    (reverse mode only)."""
-    return dense(x, w, compute_dtype)
-
-
-def einsum(spec: str, a, b, compute_dtype=jnp.float32):
-    """Two-operand einsum returning float32, operands cast to `compute_dtype`."""
-    if compute_dtype == jnp.float32:
-        return jnp.einsum(spec, a, b)
-    return jnp.einsum(spec, a.astype(compute_dtype), b.astype(compute_dtype),
-                      preferred_element_type=jnp.float32)
+def einsum(spec: str, a, b, numerics: Numerics):
+    """Two-operand einsum returning float32, operands cast to the compute dtype."""
+    return cast_einsum(spec, a, b, numerics.dtype)
 
 
 def add_last(x, v):
@@ -90,29 +77,31 @@ class Linear(nn.Module):
     """Dense layer: (..., in) -> (..., features); params kernel (in, features), bias (features,)."""
 
     features: int
-    compute_dtype: str = "float32"
+    numerics: Numerics = Numerics()
     use_bias: bool = True
 
     @nn.compact
     def __call__(self, x):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
-        y = matmul(x, kernel, dtype_of(self.compute_dtype))
+        y = matmul(x, kernel, self.numerics)
         if self.use_bias:
             y = add_last(y, self.param("bias", torch_uniform(fan_in), (self.features,)))
         return y
 
 
 class LayerNorm(nn.Module):
-    """LayerNorm over the last axis; params scale (D,), bias (D,); eps 1e-5 (norm.layer_norm,
-    with its own reverse rule)."""
+    """LayerNorm over the last axis (the kernel set's layer_norm, eps 1e-5): (..., D) ->
+    (..., D) float32; params scale (D,), bias (D,)."""
+
+    numerics: Numerics = Numerics()
 
     @nn.compact
     def __call__(self, x):
         dim = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (dim,))
         bias = self.param("bias", nn.initializers.zeros, (dim,))
-        return layer_norm(x, scale, bias)
+        return self.numerics.ops.layer_norm(x, scale, bias)
 
 
 ACTIVATIONS = {"relu": jax.nn.relu, "elu": jax.nn.elu, "gelu": gelu, "none": lambda x: x}
@@ -126,13 +115,13 @@ class MLP(nn.Module):
 
     features: Sequence[int]
     activation: str = "relu"
-    compute_dtype: str = "float32"
+    numerics: Numerics = Numerics()
 
     @nn.compact
     def __call__(self, x):
         act = ACTIVATIONS[self.activation]
         for i, width in enumerate(self.features):
-            x = Linear(width, self.compute_dtype, name=f"layer_{i}")(x)
+            x = Linear(width, self.numerics, name=f"layer_{i}")(x)
             if i + 1 < len(self.features):
                 x = act(x)
         return x
@@ -148,16 +137,16 @@ class PartsLinear(nn.Module):
     """
 
     features: int
-    compute_dtype: str = "float32"
+    numerics: Numerics = Numerics()
 
     @nn.compact
     def __call__(self, parts):
         fan_in = sum(p.shape[-1] for p in parts)
         kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
         bias = self.param("bias", torch_uniform(fan_in), (self.features,))
-        cdt, start, total = dtype_of(self.compute_dtype), 0, None
+        start, total = 0, None
         for part in parts:
-            term = matmul(part, kernel[start:start + part.shape[-1]], cdt)
+            term = matmul(part, kernel[start:start + part.shape[-1]], self.numerics)
             total, start = term if total is None else total + term, start + part.shape[-1]
         return add_last(total, bias)
 
@@ -177,12 +166,12 @@ class LinearParams(nn.Module):
 class FeedForward(nn.Module):
     """Transformer FFN: Linear(ff) -> exact GELU -> dropout -> Linear(dim). (..., D) -> (..., D).
 
-    Parameters as two Linear layers (linear_in, linear_out); computed by
-    dtpp_jax.model.ffn.feed_forward (one reverse rule for the whole layer)."""
+    Parameters as two Linear layers (linear_in, linear_out); computed by the kernel set's
+    feed_forward."""
 
     ff_dim: int
     dropout: float = 0.0
-    compute_dtype: str = "float32"
+    numerics: Numerics = Numerics()
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
@@ -191,4 +180,5 @@ class FeedForward(nn.Module):
         w2, b2 = LinearParams(dim, name="linear_out")(self.ff_dim)
         rate = 0.0 if deterministic else self.dropout
         words = dropout_words(self) if rate > 0.0 else jnp.zeros((2,), jnp.uint32)
-        return feed_forward(x, w1, b1, w2, b2, words, rate, dtype_of(self.compute_dtype))
+        return self.numerics.ops.feed_forward(x, w1, b1, w2, b2, words, rate,
+                                              self.numerics.dtype)

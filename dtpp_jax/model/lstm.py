@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from dtpp_jax.model.layers import add_last, dtype_of, matmul, torch_uniform
+from dtpp_jax.model.kernels import Numerics
+from dtpp_jax.model.layers import add_last, matmul, torch_uniform
 
 
 class LSTMWeights(nn.Module):
@@ -49,22 +50,22 @@ def _cell(gates, c):
 
 
 def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
-              compute_dtype: str = "float32") -> list[jax.Array]:
+              numerics: Numerics = Numerics()) -> list[jax.Array]:
     """Run several LSTM stacks over their sequences in one scan.
 
     stacks[s]: the layer tuples from LSTMWeights; inputs[s]: (B_s, T, F_s) float32, the same
-    T for all. Returns [(B_s, H) top-layer output at the last step for each stack].
+    T for all; numerics: the matmuls' compute dtype and kernel set.
+    Returns [(B_s, H) top-layer output at the last step for each stack].
     A wavefront: in iteration i layer k advances its time step i - k, reading layer k-1's
     output of iteration i - 1, so the layers (and stacks) of one iteration are independent
     and the loop has T + layers - 1 iterations; the arithmetic per cell is the plain
     LSTM's. (Unrolling the scan fully was no faster at the reference size and took the
     tiny config's train step from 28 s to 69 s of compilation.)
     """
-    cdt = dtype_of(compute_dtype)
     steps = inputs[0].shape[1]
     depth = max(len(layers) for layers in stacks)
     # Layer 0's input projection does not depend on the recurrence: one matmul for all steps.
-    projected = [jnp.swapaxes(add_last(matmul(x, layers[0][0], cdt), layers[0][2]), 0, 1)
+    projected = [jnp.swapaxes(add_last(matmul(x, layers[0][0], numerics), layers[0][2]), 0, 1)
                  for layers, x in zip(stacks, inputs)]  # (T, B_s, 4H)
     projected = [jnp.concatenate([p, jnp.zeros((depth - 1,) + p.shape[1:], p.dtype)])
                  for p in projected]  # layer 0 idles in the last depth - 1 iterations
@@ -76,11 +77,11 @@ def run_lstms(stacks: Sequence[tuple], inputs: Sequence[jax.Array], *,
             new_layers = []
             for k, ((w_ih, w_hh, b_ih, b_hh), (h, c)) in enumerate(zip(layers, layer_states)):
                 if k == 0:
-                    gates = x_proj + add_last(matmul(h, w_hh, cdt), b_hh)
+                    gates = x_proj + add_last(matmul(h, w_hh, numerics), b_hh)
                 else:
                     below = layer_states[k - 1][0]  # layer k-1 at this layer's time step
-                    gates = add_last(matmul(below, w_ih, cdt), b_ih) + add_last(
-                        matmul(h, w_hh, cdt), b_hh)
+                    gates = add_last(matmul(below, w_ih, numerics), b_ih) + add_last(
+                        matmul(h, w_hh, numerics), b_hh)
                 new_h, new_c = _cell(gates, c)
                 active = (iteration >= k) & (iteration < steps + k)
                 new_layers.append((jnp.where(active, new_h, h), jnp.where(active, new_c, c)))

@@ -1,7 +1,8 @@
-"""dense_grad.dense: its hand-written backward equals autodiff of a plain matmul under every
-batching a model meets (shared weight, per-element weight, nested vmap, lax.scan), and the
-weight gradient of a shared weight is one folded contraction, not one dot per sample; the
-bf16 operands of the weight gradients and of the attention matmuls stay bf16 when compiled."""
+"""kernels.xla_cpu.matmul: dense's hand-written backward equals autodiff of the reference dense
+under every batching a model meets (shared weight, per-element weight, nested vmap,
+lax.scan), and the weight gradient of a shared weight is one folded contraction, not one dot
+per sample; the bf16 operands of the weight gradients and of the attention matmuls stay bf16
+when compiled."""
 from __future__ import annotations
 
 import re
@@ -12,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dtpp_jax.model.attention import _attention_matmul
-from dtpp_jax.model.decoder import scene_attention_mix
-from dtpp_jax.model.dense_grad import batched_matmul, dense, kept_transpose, weight_gradient
+from dtpp_jax.model.kernels import reference
+from dtpp_jax.model.kernels.xla_cpu.matmul import (attention_logits, attention_mix,
+                                                   batched_matmul, dense, kept_transpose,
+                                                   weight_gradient)
 
 
 def _data(seed=0, batch=(3,), rows=5, k=4, n=6):
@@ -49,7 +51,7 @@ def test_shared_weight_under_vmap():
     def batched(mm):
         return lambda x, w: jnp.sum(jax.vmap(lambda xi, ti: _loss(mm, xi, w, ti))(x, target))
 
-    _assert_grads_match(batched(dense), batched(jnp.matmul), x, w)
+    _assert_grads_match(batched(dense), batched(reference.dense), x, w)
 
 
 def test_per_element_weight_under_vmap():
@@ -61,7 +63,7 @@ def test_per_element_weight_under_vmap():
         return lambda x, ws: jnp.sum(jax.vmap(lambda xi, wi, ti: _loss(mm, xi, wi, ti))(
             x, ws, target))
 
-    _assert_grads_match(batched(dense), batched(jnp.matmul), x, ws)
+    _assert_grads_match(batched(dense), batched(reference.dense), x, ws)
 
 
 def test_nested_vmap_and_leading_axes():
@@ -72,10 +74,10 @@ def test_nested_vmap_and_leading_axes():
         outer = jax.vmap(inner, in_axes=(0, 0, None))
         return lambda x, w: jnp.sum(outer(x, target, w))
 
-    _assert_grads_match(batched(dense), batched(jnp.matmul), x, w)
+    _assert_grads_match(batched(dense), batched(reference.dense), x, w)
     # Unbatched, with several leading axes folded into rows.
     _assert_grads_match(lambda x, w: _loss(dense, x, w, target),
-                        lambda x, w: _loss(jnp.matmul, x, w, target), x, w)
+                        lambda x, w: _loss(reference.dense, x, w, target), x, w)
 
 
 def test_inside_scan_under_vmap():
@@ -90,7 +92,7 @@ def test_inside_scan_under_vmap():
             return jnp.sum(jax.lax.scan(body, jnp.zeros((4,)), xi)[0])
         return lambda x, w: jnp.sum(jax.vmap(one, in_axes=(0, None))(x, w))
 
-    _assert_grads_match(batched(dense), batched(jnp.matmul), x, w)
+    _assert_grads_match(batched(dense), batched(reference.dense), x, w)
 
 
 def test_bfloat16_gradient_close_to_float32():
@@ -151,7 +153,7 @@ def test_gradient_of_a_gradient():
         inner = lambda w: jnp.sum(jax.vmap(lambda xi, ti: _loss(mm, xi, w, ti))(x, target))  # noqa: E731
         return lambda w: jnp.sum(jnp.square(jax.grad(inner)(w)))
 
-    got, want = jax.grad(grad_norm(dense))(w), jax.grad(grad_norm(jnp.matmul))(w)
+    got, want = jax.grad(grad_norm(dense))(w), jax.grad(grad_norm(reference.dense))(w)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)
 
 
@@ -256,42 +258,35 @@ def _dot_operand_dtypes(text):
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's rewrite of the dot")
 def test_bfloat16_attention_dots_stay_bfloat16():
-    """The reason for kept_transpose: the decoder's bf16 value mix and the encoder's bf16
-    attention, vmapped over scenes, compile to bf16 dots (with plain transposes XLA ran them
-    in float32 on converted copies)."""
+    """The reason for kept_transpose: the encoder's bf16 attention, vmapped over scenes,
+    forward and backward, compiles to bf16 dots (with plain transposes XLA ran them in
+    float32 on converted copies)."""
     rng = np.random.default_rng(2)
     f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)  # noqa: E731
-    probs, values = f(2, 2, 3, 4, 2, 10), f(2, 10, 2, 8)  # (B, H, A, M, n, N), (B, N, H, dh)
-    mix = lambda p, v: jnp.sum(jnp.tanh(scene_attention_mix(p, v, jnp.bfloat16)))  # noqa: E731
     q = f(2, 1, 12, 2, 8)  # (scenes, sequences, tokens, heads, dh)
     probs_enc = jax.nn.softmax(f(2, 1, 2, 12, 12), axis=-1)
 
     def encoder(q, p):
-        logits = _attention_matmul("bqhd,bkhd->bhqk", q, q, jnp.bfloat16)
-        return jnp.sum(jnp.tanh(logits)) + jnp.sum(jnp.tanh(
-            _attention_matmul("bhqk,bkhd->bqhd", p, q, jnp.bfloat16)))
+        logits = attention_logits(q, q, jnp.bfloat16)
+        return jnp.sum(jnp.tanh(logits)) + jnp.sum(jnp.tanh(attention_mix(p, q, jnp.bfloat16)))
 
-    # The encoder's forward and backward; the mix's forward (its backward's g @ b^T still
-    # runs in float32: the cotangent arrives transposed).
-    for fn, args in ((jax.value_and_grad(encoder, argnums=(0, 1)), (q, probs_enc)),
-                     (mix, (probs, values))):
-        text = jax.jit(jax.vmap(fn)).lower(*args).compile().as_text()
-        dots = _dot_operand_dtypes(text)
-        assert dots and all(d == ("bf16", "bf16") for d in dots), dots
+    fn = jax.value_and_grad(encoder, argnums=(0, 1))
+    text = jax.jit(jax.vmap(fn)).lower(q, probs_enc).compile().as_text()
+    dots = _dot_operand_dtypes(text)
+    assert dots and all(d == ("bf16", "bf16") for d in dots), dots
 
 
-@pytest.mark.parametrize("spec", ["bqhd,bkhd->bhqk", "bhqk,bkhd->bqhd"])
-def test_bfloat16_attention_matmul_equals_einsum(spec):
+@pytest.mark.parametrize("kernel", ["attention_logits", "attention_mix"])
+def test_bfloat16_attention_matmul_equals_reference(kernel):
     """The encoder attention's bf16 batched-matmul form: forward and gradients equal the
-    plain bf16 einsum's under vmap over scenes."""
+    reference's bf16 einsum under vmap over scenes."""
     rng = np.random.default_rng(6)
-    shapes = {"bqhd": (2, 3, 10, 2, 4), "bhqk": (2, 3, 2, 10, 10), "bkhd": (2, 3, 10, 2, 4)}
-    lhs_spec, rhs_spec = spec.split("->")[0].split(",")
-    a = jnp.asarray(rng.normal(size=shapes[lhs_spec]), jnp.float32)
-    b = jnp.asarray(rng.normal(size=shapes[rhs_spec]), jnp.float32)
-    plain = lambda x, y: jnp.einsum(spec, x.astype(jnp.bfloat16), y.astype(jnp.bfloat16),  # noqa: E731
-                                    preferred_element_type=jnp.float32)
-    mine = lambda x, y: _attention_matmul(spec, x, y, jnp.bfloat16)  # noqa: E731
+    lhs_shape = (2, 3, 10, 2, 4) if kernel == "attention_logits" else (2, 3, 2, 10, 10)
+    a = jnp.asarray(rng.normal(size=lhs_shape), jnp.float32)
+    b = jnp.asarray(rng.normal(size=(2, 3, 10, 2, 4)), jnp.float32)
+    plain = lambda x, y: getattr(reference, kernel)(x, y, jnp.bfloat16)  # noqa: E731
+    mine = lambda x, y: {"attention_logits": attention_logits,  # noqa: E731
+                         "attention_mix": attention_mix}[kernel](x, y, jnp.bfloat16)
     np.testing.assert_allclose(np.asarray(jax.vmap(mine)(a, b)),
                                np.asarray(jax.vmap(plain)(a, b)), rtol=1e-5, atol=1e-5)
     loss = lambda mm: lambda x, y: jnp.sum(jnp.tanh(jax.vmap(mm)(x, y)))  # noqa: E731

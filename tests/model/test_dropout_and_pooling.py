@@ -1,14 +1,15 @@
 """The hashed dropout mask (rate, independence, determinism, scaling), the custom
 gradient of the cost network's max-pooled matmul (against autodiff of the plain form) and
-its chained mean over time steps (against jnp.mean)."""
+its chained mean over time steps (against the reference kernels)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import linen as nn
 
-from dtpp_jax.model.cost import max_pooled_matmul, mean_over_steps
 from dtpp_jax.model.dropout import Dropout, dropout, keep_mask
+from dtpp_jax.model.kernels import reference
+from dtpp_jax.model.kernels.xla_cpu import max_pooled_matmul, mean_over_steps
 
 WORDS = jnp.asarray([12345, 678910], jnp.uint32)
 
@@ -72,7 +73,7 @@ def test_max_pooled_matmul_gradient_matches_autodiff():
     kernel = jnp.asarray(rng.normal(size=(4, 6)), jnp.float32)
     cotangent = jnp.asarray(rng.normal(size=(3, 7, 6)), jnp.float32)
     ours = lambda x, w: jnp.sum(max_pooled_matmul(x, w) * cotangent)  # noqa: E731
-    plain = lambda x, w: jnp.sum(jnp.max(x @ w, axis=1) * cotangent)  # noqa: E731
+    plain = lambda x, w: jnp.sum(reference.max_pooled_matmul(x, w) * cotangent)  # noqa: E731
     assert float(ours(x, kernel)) == pytest.approx(float(plain(x, kernel)), rel=1e-6)
     gx, gw = jax.grad(ours, (0, 1))(x, kernel)
     px, pw = jax.grad(plain, (0, 1))(x, kernel)
@@ -101,10 +102,12 @@ def test_mean_over_steps_matches_the_plain_mean_and_its_gradient():
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(3, 4, 80, 6)), jnp.float32)  # vmapped (B, M, T, I)
     chained = jax.jit(jax.vmap(mean_over_steps))
-    np.testing.assert_allclose(chained(x), jnp.mean(x, axis=2), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(chained(x), jax.vmap(reference.mean_over_steps)(x), rtol=1e-6,
+                               atol=1e-6)
     weights = jnp.asarray(rng.normal(size=(3, 4, 6)), jnp.float32)
     ours = lambda x: jnp.sum(jnp.sin(jax.vmap(mean_over_steps)(x)) * weights)  # noqa: E731
-    plain = lambda x: jnp.sum(jnp.sin(jnp.mean(x, axis=2)) * weights)  # noqa: E731
+    plain_mean = jax.vmap(reference.mean_over_steps)
+    plain = lambda x: jnp.sum(jnp.sin(plain_mean(x)) * weights)  # noqa: E731
     np.testing.assert_allclose(jax.grad(ours)(x), jax.grad(plain)(x), rtol=1e-5, atol=1e-7)
     # one time step is its own mean; a step's change moves the mean by 1/T of it
     np.testing.assert_array_equal(mean_over_steps(x[0, :, :1]), x[0, :, 0])
@@ -144,6 +147,6 @@ def test_max_pooled_matmul_bf16_gradient_close_to_autodiff():
     kernel = jnp.asarray(rng.normal(size=(8, 6)), jnp.float32)
     cotangent = jnp.asarray(rng.normal(size=(3, 7, 6)), jnp.float32)
     ours = lambda w: jnp.sum(max_pooled_matmul(x, w, jnp.bfloat16) * cotangent)  # noqa: E731
-    plain = lambda w: jnp.sum(jnp.max(x @ w, axis=1) * cotangent)  # noqa: E731
+    plain = lambda w: jnp.sum(reference.max_pooled_matmul(x, w) * cotangent)  # noqa: E731
     np.testing.assert_allclose(jax.jit(jax.grad(ours))(kernel), jax.grad(plain)(kernel),
                                rtol=2e-2, atol=5e-2)

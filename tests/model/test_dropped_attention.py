@@ -1,6 +1,7 @@
-"""dropped_scene_attention: the same output as the plain composition (probs -> dropout ->
-mix) and, through its hand-written reverse rule, the same gradients as autodiff of it, under
-vmap with per-sample dropout words, with invalid scene tokens and branches."""
+"""dropped_scene_attention: the reference equals the plain composition (probs -> dropout ->
+mix); the xla_cpu kernel's dropout is live, its gradient matches central differences in
+float64, peaked logits and bad arguments are handled. (Its agreement with the reference,
+values and gradients under vmap, f32 and bf16: test_kernel_sets.)"""
 from __future__ import annotations
 
 import jax
@@ -11,7 +12,8 @@ import pytest
 from dtpp_jax.model.decoder import (scene_attention_logits, scene_attention_mix,
                                     scene_attention_probs)
 from dtpp_jax.model.dropout import dropout
-from dtpp_jax.model.dropped_attention import dropped_scene_attention
+from dtpp_jax.model.kernels import reference
+from dtpp_jax.model.kernels.xla_cpu import dropped_scene_attention
 
 RATE = 0.3
 
@@ -27,43 +29,29 @@ def _inputs(seed=0, batch=3, agents=4, branches=5, steps=3, keys=11, heads=2, dh
             words, f(batch, agents, branches, steps, heads, dh))
 
 
-def _plain(cdt):
+def _attend(kernel, cdt):
     def attend(qa, qt, k, v, scene_valid, branch_valid, words):
-        probs = scene_attention_probs(qa, qt, k, scene_valid=scene_valid,
-                                      branch_valid=branch_valid, mask_value=-1e9,
-                                      compute_dtype=cdt)
-        return scene_attention_mix(dropout(probs, words, RATE), v, cdt)
+        la, lt = scene_attention_logits(qa, qt, k, cdt)
+        return kernel(la, lt, v, scene_valid, branch_valid, words, rate=RATE, mask_value=-1e9,
+                      compute_dtype=cdt)
     return attend
+
+
+def _plain(cdt):
+    return _attend(reference.dropped_scene_attention, cdt)
 
 
 def _fused(cdt):
-    def attend(qa, qt, k, v, scene_valid, branch_valid, words):
-        la, lt = scene_attention_logits(qa, qt, k, cdt)
-        return dropped_scene_attention(la, lt, v, scene_valid, branch_valid, words, rate=RATE,
-                                       mask_value=-1e9, compute_dtype=cdt)
-    return attend
+    return _attend(dropped_scene_attention, cdt)
 
 
-def _loss(attend):
-    def loss(qa, qt, k, v, scene_valid, branch_valid, words, target):
-        out = jax.vmap(attend)(qa, qt, k, v, scene_valid, branch_valid, words)
-        return jnp.sum(jnp.tanh(out) * target)  # tanh: the cotangent depends on the output
-    return loss
-
-
-@pytest.mark.parametrize("cdt,tol", [(jnp.float32, 2e-5), (jnp.bfloat16, 2e-2)])
-def test_output_and_gradients_equal_autodiff_of_the_plain_form(cdt, tol):
-    args = _inputs()
-    out = jax.vmap(_fused(cdt))(*args[:7])
-    want = jax.vmap(_plain(cdt))(*args[:7])
-    np.testing.assert_allclose(np.asarray(out), np.asarray(want), rtol=1e-5, atol=1e-5)
-    got = jax.jit(jax.grad(_loss(_fused(cdt)), argnums=(0, 1, 2, 3)))(*args)
-    ref = jax.grad(_loss(_plain(cdt)), argnums=(0, 1, 2, 3))(*args)
-    for name, g, e in zip(("q_agent", "q_tree", "keys", "values"), got, ref):
-        scale = float(jnp.max(jnp.abs(e)))
-        assert scale > 0, name
-        np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=tol,
-                                   err_msg=name)
+def test_reference_equals_probs_dropout_mix():
+    """The reference against the decoder's plain softmax weights, dropped by hand."""
+    qa, qt, k, v, sv, bv, words, _ = (a[0] for a in _inputs(seed=3))
+    probs = scene_attention_probs(qa, qt, k, scene_valid=sv, branch_valid=bv, mask_value=-1e9)
+    want = jnp.einsum("hamnk,khd->amnhd", dropout(probs, words, RATE), v)
+    got = _plain(jnp.float32)(qa, qt, k, v, sv, bv, words)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
 def test_dropout_changes_the_output_and_words_matter():

@@ -1,6 +1,7 @@
-"""ffn.feed_forward: its forward equals the layer-by-layer FFN (Linear, GELU, hashed dropout,
-Linear) and its hand-written backward equals autodiff of that plain form, with dropout, under
-vmap with per-sample dropout words and shared weights, in float32 and bfloat16."""
+"""kernels.xla_cpu feed_forward: its forward equals the reference FFN (Linear, GELU, hashed
+dropout, Linear) and its hand-written backward equals autodiff of the reference, with
+dropout, under vmap with per-sample dropout words and shared weights, in float32 and
+bfloat16; the reference itself equals the FFN written out from jnp primitives."""
 from __future__ import annotations
 
 import jax
@@ -8,9 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dtpp_jax.model.dropout import dropout
-from dtpp_jax.model.layers import add_last
-from dtpp_jax.model.ffn import feed_forward, gelu, gelu_derivative
+from dtpp_jax.model.dropout import keep_mask
+from dtpp_jax.model.kernels import reference
+from dtpp_jax.model.kernels.common import gelu, gelu_derivative
+from dtpp_jax.model.kernels.xla_cpu import feed_forward
 
 RATE = 0.25
 
@@ -21,12 +23,20 @@ def _params(seed=0, d=6, f=10):
                  for s in ((d, f), (f,), (f, d), (d,)))
 
 
-def _plain(x, w1, b1, w2, b2, words, rate, dtype):
-    """The FFN as plain jnp ops (autodiff through everything)."""
-    mm = lambda a, b: jnp.matmul(a.astype(dtype), b.astype(dtype),  # noqa: E731
-                                 preferred_element_type=jnp.float32)
-    h = gelu(add_last(mm(x, w1), b1))
-    return add_last(mm(dropout(h, words, rate) if rate else h, w2), b2)
+_plain = reference.feed_forward
+
+
+def test_reference_equals_the_ffn_written_out():
+    """The reference against an independent float32 computation: matmuls, erf GELU, the
+    keep mask applied by hand."""
+    x, _, words = _batch()
+    w1, b1, w2, b2 = _params()
+    z = jnp.einsum("...d,df->...f", x[0], w1) + b1[None, None]
+    hidden = jax.nn.gelu(z, approximate=False)
+    hidden = jnp.where(keep_mask(hidden.shape, words[0], RATE), hidden / (1 - RATE), 0.0)
+    want = jnp.einsum("...f,fd->...d", hidden, w2) + b2[None, None]
+    got = _plain(x[0], w1, b1, w2, b2, words[0], RATE, jnp.float32)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
 
 
 def _batch(seed=1, batch=3, rows=(4, 5), d=6):
@@ -59,7 +69,7 @@ def test_forward_equals_plain_layers(rate):
                                np.asarray(hidden(x, jnp.roll(words, 1, axis=0))))
 
 
-@pytest.mark.parametrize("rate", [0.0, RATE])
+@pytest.mark.parametrize("rate", [0.0])  # rate > 0: test_kernel_sets
 @pytest.mark.parametrize("dtype,tol", [(jnp.float32, 2e-5), (jnp.bfloat16, 2e-2)])
 def test_gradients_equal_autodiff_of_plain_layers(rate, dtype, tol):
     x, target, words = _batch()

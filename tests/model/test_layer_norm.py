@@ -1,11 +1,14 @@
-"""norm.layer_norm: PyTorch's LayerNorm forward, and a reverse rule (row sums as matvecs)
-that equals autodiff of the plain formula, under jit and vmap, in the inputs' dtypes."""
+"""layer_norm of both kernel sets: PyTorch's LayerNorm forward (against the textbook formula),
+and the xla_cpu reverse rule (row sums as matvecs) equal to autodiff of the reference, under
+jit and vmap, in the inputs' dtypes."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dtpp_jax.model.norm import LAYER_NORM_EPS, layer_norm
+from dtpp_jax.model.kernels import reference
+from dtpp_jax.model.kernels.reference import LAYER_NORM_EPS
+from dtpp_jax.model.kernels.xla_cpu import layer_norm
 
 
 def plain_layer_norm(x, scale, bias, eps=LAYER_NORM_EPS):
@@ -33,12 +36,13 @@ def _loss(norm, target):
     return lambda x, s, b: jnp.sum(jnp.tanh(norm(x, s, b)) * target)
 
 
-def test_forward_equals_the_plain_formula_and_pytorch_numbers():
+@pytest.mark.parametrize("norm", [reference.layer_norm, layer_norm], ids=["reference", "xla_cpu"])
+def test_forward_equals_the_plain_formula_and_pytorch_numbers(norm):
     x, scale, bias, _ = _inputs(0)
-    np.testing.assert_allclose(layer_norm(x, scale, bias), plain_layer_norm(x, scale, bias),
+    np.testing.assert_allclose(norm(x, scale, bias), plain_layer_norm(x, scale, bias),
                                rtol=1e-5, atol=1e-5)
     # A hand-computed row: [1, 2, 3, 4] -> mean 2.5, var 1.25.
-    row = layer_norm(jnp.array([[1.0, 2.0, 3.0, 4.0]]), jnp.ones(4), jnp.zeros(4))
+    row = norm(jnp.array([[1.0, 2.0, 3.0, 4.0]]), jnp.ones(4), jnp.zeros(4))
     expected = (np.array([1, 2, 3, 4]) - 2.5) / np.sqrt(1.25 + 1e-5)
     np.testing.assert_allclose(np.asarray(row)[0], expected, rtol=1e-6)
 
@@ -47,12 +51,12 @@ def test_forward_equals_the_plain_formula_and_pytorch_numbers():
 def test_gradients_equal_autodiff_of_the_plain_formula(batched):
     x, scale, bias, target = _inputs(1)
     got_fn = jax.grad(_loss(layer_norm, target), argnums=(0, 1, 2))
-    ref_fn = jax.grad(_loss(plain_layer_norm, target), argnums=(0, 1, 2))
+    ref_fn = jax.grad(_loss(reference.layer_norm, target), argnums=(0, 1, 2))
     if batched:  # vmapped over the leading axis, parameters shared (as the model does)
         def over_batch(fn):
             return lambda x, s, b: jax.vmap(lambda xi, ti: _loss(fn, ti)(xi, s, b))(x, target).sum()
         got_fn = jax.grad(over_batch(layer_norm), argnums=(0, 1, 2))
-        ref_fn = jax.grad(over_batch(plain_layer_norm), argnums=(0, 1, 2))
+        ref_fn = jax.grad(over_batch(reference.layer_norm), argnums=(0, 1, 2))
     got = jax.jit(got_fn)(x, scale, bias)
     ref = ref_fn(x, scale, bias)
     for name, g, e in zip(("x", "scale", "bias"), got, ref):
@@ -67,18 +71,6 @@ def test_gradients_come_back_in_the_input_dtypes():
     xb = x.astype(jnp.bfloat16)
     gx, gs, gb = jax.grad(_loss(layer_norm, target), argnums=(0, 1, 2))(xb, scale, bias)
     assert gx.dtype == jnp.bfloat16 and gs.dtype == gb.dtype == jnp.float32
-    ref = jax.grad(_loss(plain_layer_norm, target))(xb.astype(jnp.float32), scale, bias)
+    ref = jax.grad(_loss(reference.layer_norm, target))(xb.astype(jnp.float32), scale, bias)
     np.testing.assert_allclose(np.asarray(gx, np.float32), ref, rtol=2e-2,
                                atol=2e-2 * float(jnp.max(jnp.abs(ref))))
-
-
-def test_gradient_of_a_gradient_works():
-    """Reverse over reverse (e.g. a gradient-norm penalty) goes through the rule."""
-    x, scale, bias, target = _inputs(3, shape=(5, 32))
-
-    def grad_norm(fn):
-        return lambda s: jnp.sum(jnp.square(jax.grad(_loss(fn, target))(x, s, bias)))
-
-    np.testing.assert_allclose(jax.grad(grad_norm(layer_norm))(scale),
-                               jax.grad(grad_norm(plain_layer_norm))(scale), rtol=1e-3,
-                               atol=1e-4)

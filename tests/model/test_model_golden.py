@@ -196,6 +196,22 @@ def test_bfloat16_close_to_float32(main_run, params, cfg, golden_model):
     print(f"bf16 vs f32: max prediction diff {diff:.4f} m, max score diff {score_diff:.5f}")
 
 
+def test_reference_kernel_set_keeps_golden_parity(main_run, params, cfg, golden_model):
+    """The heavy parity tests above run the default set (kernels 'auto'); the reference set
+    reproduces the golden stage-2 predictions and scores too, and agrees with it."""
+    assert cfg.model.kernels in ("reference", "xla_cpu")  # configs.load resolved 'auto'
+    cfg_ref = config_lib.replace(cfg, **{"model.kernels": "reference"})
+    scene, _, _, trees, outs = main_run
+    out = jax.jit(lambda p, s, t: model.score_tree(p, cfg_ref, s, t, 80))(params, scene, trees[2])
+    valid = np.asarray(out.branch_valid)
+    d = golden_model
+    close(out.predictions[valid], d["output/stage2/agent_predictions"][0][valid],
+          "reference kernels: stage 2 predictions")
+    close(out.scores[valid], d["output/stage2/scores"][0][valid], "reference kernels: scores")
+    np.testing.assert_allclose(np.asarray(out.predictions), np.asarray(outs[2].predictions),
+                               **TOL)
+
+
 def test_import_errors(golden_model, cfg):
     state = golden_state(golden_model)
     missing = {k: v for k, v in state.items() if k != "decoder/time_embed.weight"}

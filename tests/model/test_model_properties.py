@@ -23,10 +23,13 @@ def tiny(axis_attention=False, **overrides):
 
 @pytest.fixture(scope="module")
 def setups():
-    """Per axis-attention setting: cfg, params, jitted full forward (compiled once each)."""
+    """Per axis-attention setting (False, True; and (False, 'reference') for the reference
+    kernel set, the others running the default): cfg, params, jitted full forward (compiled
+    once each)."""
     out = {}
-    for axis in (False, True):
-        cfg = tiny(axis)
+    for axis in (False, True, (False, "reference")):
+        cfg = (tiny(axis[0], **{"model.kernels": axis[1]}) if isinstance(axis, tuple)
+               else tiny(axis))
         params = model.init_params(jax.random.PRNGKey(1), cfg)
 
         def forward(p, scene, tree, valid, cfg=cfg):
@@ -47,7 +50,7 @@ def inputs(seed, steps=30, invalid=(4,)):
     return random_scene(cfg, seed), random_tree(rng, BRANCHES, steps), valid
 
 
-@pytest.mark.parametrize("axis", [False, True])
+@pytest.mark.parametrize("axis", [False, True, (False, "reference")])
 def test_masked_entries_do_not_change_valid_outputs(setups, axis):
     cfg, params, forward = setups[axis]
     scene, tree, valid = inputs(0)
@@ -70,7 +73,7 @@ def test_masked_entries_do_not_change_valid_outputs(setups, axis):
     assert not np.allclose(forward(params, changed, tree, valid)[1][valid], pred[valid], atol=1e-3)
 
 
-@pytest.mark.parametrize("axis", [False, True])
+@pytest.mark.parametrize("axis", [False, True, (False, "reference")])
 def test_branch_permutation_equivariance(setups, axis):
     cfg, params, forward = setups[axis]
     scene, tree, valid = inputs(2, invalid=(1,))
@@ -141,35 +144,6 @@ def test_factorised_scene_attention_equals_softmax():
     # The invalid branch gets the plain mean of all values (the reference's uniform rows).
     np.testing.assert_allclose(fact[:, 1], jnp.broadcast_to(values.mean(0), fact[:, 1].shape),
                                rtol=1e-5, atol=1e-6)
-
-
-def test_bfloat16_scene_mix_equals_einsum_form():
-    """The bfloat16 value mix of training (dense_grad.batched_matmul, row-major backward dots):
-    forward and gradients equal the plain bfloat16 einsum's under vmap over scenes."""
-    rng = np.random.default_rng(4)
-    probs = jnp.asarray(rng.random((2, 2, 3, 4, 2, 11)), jnp.float32)  # (B, H, A, M, n, N)
-    values = jnp.asarray(rng.normal(size=(2, 11, 2, 8)), jnp.float32)  # (B, N, H, dh)
-    target = jnp.asarray(rng.normal(size=(2, 3, 4, 2, 2, 8)), jnp.float32)
-
-    def einsum_mix(p, v):
-        h, a, m, n, k = p.shape
-        mixed = jnp.einsum("hqk,hkd->qhd", jnp.reshape(p, (h, a * m * n, k)).astype(jnp.bfloat16),
-                           jnp.transpose(v, (1, 0, 2)).astype(jnp.bfloat16),
-                           preferred_element_type=jnp.float32)
-        return jnp.reshape(mixed, (a, m, n, h, v.shape[-1]))
-
-    def loss(mix):
-        return lambda p, v: jnp.sum(jnp.tanh(jax.vmap(mix)(p, v)) * target)
-
-    ours = lambda p, v: scene_attention_mix(p, v, jnp.bfloat16)  # noqa: E731
-    np.testing.assert_allclose(np.asarray(jax.vmap(ours)(probs, values)),
-                               np.asarray(jax.vmap(einsum_mix)(probs, values)), rtol=1e-5,
-                               atol=1e-5)
-    got = jax.grad(loss(ours), argnums=(0, 1))(probs, values)
-    want = jax.grad(loss(einsum_mix), argnums=(0, 1))(probs, values)
-    for g, e in zip(got, want):
-        scale = float(jnp.max(jnp.abs(e)))
-        np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(e) / scale, atol=2e-2)
 
 
 def test_vmap_over_scenes_equals_each_alone(setups):

@@ -1,15 +1,15 @@
 """The Transformer FFN  y = dropout(GELU(x W1 + b1)) W2 + b2  with a hand-written reverse rule.
 
-Why: the FFN's (rows, ff) hidden tensors are the largest activations of the training step
-(38400 x 1024 per stage-2 block at batch 16), and the step is bound by memory traffic.
-Autodiff of the layer-by-layer form keeps the GELU output in float32, reads it again for the
-dropout, and rebuilds GELU's derivative from several saved tensors. This rule saves the
-compute-dtype input, the pre-activation z (float32) and the dropped-out hidden tensor in the
-compute dtype (what the second matmul reads anyway), recomputes the dropout mask from its
-hash (dtpp_jax.model.dropout) and computes dz = dh * mask / (1 - rate) * GELU'(z) in one
-pass. The weight gradients are dense_grad's (compute-dtype operands, float32 accumulation).
+The FFN's (rows, ff) hidden tensors are the largest activations of the training step, which
+is bound by memory traffic on a CPU. Autodiff of the layer-by-layer form keeps the GELU
+output in float32, reads it again for the dropout, and rebuilds GELU's derivative from
+several saved tensors. This rule saves the compute-dtype input, the pre-activation z
+(float32) and the dropped-out hidden tensor in the compute dtype (what the second matmul
+reads anyway), recomputes the dropout mask from its hash (dtpp_jax.model.dropout) and
+computes dz = dh * mask / (1 - rate) * GELU'(z) in one pass. The weight gradients are
+matmul.weight_gradient's (compute-dtype operands, float32 accumulation, folded over vmap).
 
-Reverse mode only, like dense_grad.dense.
+Reverse mode only, like matmul.dense.
 """
 from __future__ import annotations
 
@@ -20,30 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dtpp_jax.model.broadcast import along_last
-from dtpp_jax.model.dense_grad import accumulated_matmul, accumulation_dtype, weight_gradient
 from dtpp_jax.model.dropout import dropout
-
-# Python floats (weakly typed): float32 stays float32, float64 gradient checks stay exact.
-_INV_SQRT2 = float(1.0 / np.sqrt(2.0))
-_INV_SQRT_2PI = float(1.0 / np.sqrt(2.0 * np.pi))
-
-
-def _normal_cdf(x):
-    return 0.5 + 0.5 * jax.lax.erf(x * _INV_SQRT2)
-
-
-def gelu(x):
-    """Exact (erf) GELU as PyTorch's CPU kernel computes it: x * (1 + erf(x / sqrt 2)) / 2.
-
-    (jax.nn.gelu's erfc form is more accurate for x < -4, where GELU is below 1e-4 in
-    magnitude; both are within 1.1e-6 absolute of the exact value. XLA:CPU splits the erfc
-    form into three memory passes: on 38400 x 1024 float32 it took 128 ms, this 81 ms.)"""
-    return x * _normal_cdf(x)
-
-
-def gelu_derivative(x):
-    """d GELU / dx = Phi(x) + x phi(x) (standard normal CDF and density), elementwise."""
-    return _normal_cdf(x) + x * (_INV_SQRT_2PI * jnp.exp(-0.5 * x * x))
+from dtpp_jax.model.kernels.common import (accumulated_matmul, accumulation_dtype, gelu,
+                                           gelu_derivative)
+from dtpp_jax.model.kernels.reference import check_rate
+from dtpp_jax.model.kernels.xla_cpu.matmul import weight_gradient
 
 
 def _rows_sum(x):
@@ -52,7 +33,7 @@ def _rows_sum(x):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7))
-def feed_forward(x, w1, b1, w2, b2, words, rate: float, compute_dtype):
+def feed_forward(x, w1, b1, w2, b2, words, rate: float, compute_dtype=jnp.float32):
     """dropout(GELU(x @ w1 + b1)) @ w2 + b2.
 
     x (..., D); w1 (D, F), b1 (F,), w2 (F, D), b2 (D,); words (2,) uint32 dropout seed
@@ -64,8 +45,7 @@ def feed_forward(x, w1, b1, w2, b2, words, rate: float, compute_dtype):
 
 
 def _forward(x, w1, b1, w2, b2, words, rate, compute_dtype):
-    if not 0.0 <= rate < 1.0:
-        raise ValueError(f"dropout rate {rate} not in [0, 1)")
+    check_rate(rate)
     xc, w1c, w2c = (a.astype(compute_dtype) for a in (x, w1, w2))
     z = accumulated_matmul(xc, w1c) + along_last(b1, x.ndim)
     # dropout scales in float32 (1 / 0.9 rounds to 1.109 in bfloat16); the cast follows.
@@ -95,4 +75,4 @@ def _feed_forward_bwd(rate, compute_dtype, residuals, g):
 
 feed_forward.defvjp(_feed_forward_fwd, _feed_forward_bwd)
 
-__all__ = ["feed_forward", "gelu", "gelu_derivative"]
+__all__ = ["feed_forward"]

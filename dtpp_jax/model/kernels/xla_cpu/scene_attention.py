@@ -1,7 +1,5 @@
 """The decoder's scene attention with dropout on its weights, as one function with a
-hand-written reverse rule (training only; planning uses the factorised form). Training uses
-it at rate 0 too (attention dropout off, or model.dropout 0; no mask is hashed then): its
-reverse rule beats autodiff of the factorised form (bf16 reference step x0.96 of that).
+hand-written reverse rule (training; planning uses the factorised form in the decoder).
 
 Per head h, with queries q = (agent a, branch m, time t) and scene keys k:
     P = softmax_k(where(mask, la[a, k] + lt[m, t, k], mask_value)),
@@ -13,15 +11,12 @@ factors divided by row sums that are one small matmul per head; the forward writ
 in the compute dtype, for the mix (and for dV = D^T g). The reverse rule recomputes P from
 the factors and the keep mask from its hash, and takes the softmax backward's row sums as
 sum_k dP[q, k] P[q, k] = sum_d g[q, d] out[q, d]  (from the small output).
-Autodiff of the plain composition instead writes the logits, P in float32 and the dropped
-cotangent, and reads P again for the row sums: ~290 MB per pass per stage-2 call at batch 16.
-Measured (reference size, batch 16, bf16, in-process A/Bs on the 2-core CPU): the training
-step 3.51 -> 3.14 s for the reverse rule with the weights stored, 3.28 -> 3.04 s for the
-factorised weights on top.
+Autodiff of the reference composition (kernels.reference.dropped_scene_attention) instead
+writes the logits, P in float32 and the dropped cotangent, and reads P again for the row sums.
 
 In bfloat16 the softmax and its backward are float32; D is rounded to bfloat16 before the mix
-(as the plain form's matmul does), so the row sums above use the rounded D (relative
-differences ~2**-8 per weight). In float32 the rule equals autodiff of the plain form to
+(as the reference's matmul does), so the row sums above use the rounded D (relative
+differences ~2**-8 per weight). In float32 the rule equals autodiff of the reference to
 rounding. The factorisation is exact unless every valid key of a row has la - ma + lt - mt
 below ~-87 (float32 underflow; see _softmax_factors).
 """
@@ -33,8 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtpp_jax.model.dense_grad import accumulated_matmul, accumulation_dtype, kept_transpose
 from dtpp_jax.model.dropout import keep_mask
+from dtpp_jax.model.kernels.common import accumulated_matmul, accumulation_dtype
+from dtpp_jax.model.kernels.reference import check_rate
+from dtpp_jax.model.kernels.xla_cpu.matmul import kept_transpose
 
 
 def dropped_scene_attention(agent_logits, tree_logits, values, scene_valid, branch_valid, words,
@@ -46,11 +43,9 @@ def dropped_scene_attention(agent_logits, tree_logits, values, scene_valid, bran
     (a query attends to valid keys if its branch is valid, else uniformly to all);
     words (2,) uint32 dropout seed words; rate in [0, 1); mask_value <= -1e4 (masked keys get
     weight exactly 0, fully masked rows uniform weights, as masked_softmax gives).
-    Returns (A, M, n, H, dh) float32. Same weights and mask as
-    scene_attention_mix(dropout(scene_attention_probs(...), words, rate), values).
+    Returns (A, M, n, H, dh) float32: kernels.reference.dropped_scene_attention.
     """
-    if not 0.0 <= rate < 1.0:
-        raise ValueError(f"dropout rate {rate} not in [0, 1)")
+    check_rate(rate)
     if mask_value > -1e4:
         raise ValueError(f"mask_value {mask_value}: masked keys get weight 0 here, which "
                          "equals the masked softmax only for mask_value <= -1e4")
@@ -102,7 +97,7 @@ def _dropped(x, words, rate: float):
 
 def _transposed(x, perm):
     """A matmul operand's transpose: in bfloat16 a kept copy (so that the dot stays in the
-    bfloat16 matmul library, see dense_grad.kept_transpose); in float32 XLA's own dot folds
+    bfloat16 matmul library, see matmul.kept_transpose); in float32 XLA's own dot folds
     a plain transpose."""
     return kept_transpose(x, perm) if x.dtype == jnp.bfloat16 else jnp.transpose(x, perm)
 
@@ -158,7 +153,7 @@ def _dropped_mix_bwd(rate, compute_dtype, residuals, g):
     d_logits = jnp.where(factors[3], probs * (d_probs - delta), 0.0)
     d_agent = jnp.sum(d_logits, axis=(2, 3)).astype(agent_dtype.dtype)  # (H, A, N)
     d_tree = jnp.sum(d_logits, axis=1).astype(tree_dtype.dtype)  # (H, M, n, N)
-    # dV = D^T g, as (g^T D)^T so that both operands are row-major (dense_grad).
+    # dV = D^T g, as (g^T D)^T so that both operands are row-major (see matmul).
     d_values_t = accumulated_matmul(_transposed(g_by_head, (0, 2, 1)), flat)  # (H, dh, N)
     d_values = jnp.transpose(jax.lax.optimization_barrier(d_values_t), (2, 0, 1))
     return (d_agent, d_tree, d_values.astype(values_dtype.dtype), None, None, None)

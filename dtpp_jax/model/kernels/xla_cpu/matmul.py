@@ -1,27 +1,25 @@
-"""x @ W with a hand-written reverse rule, for the training step's speed on XLA:CPU.
+"""Tuned matmuls for XLA:CPU: a weight matmul with a hand-written reverse rule, a batched
+matmul whose backward dots are row-major, and the encoder attention's two einsums in bfloat16.
 
-Autodiff of a matmul vmapped over the batch is slow on XLA:CPU: the weight gradient is one
-dot contracting the (batch, rows) axes of two transposed copies, run outside the fast
-matmul library, and in bfloat16 mode every backward dot is float32 (the cotangent of a
-float32 output is float32). The rule here computes
-  dx = g @ W^T and dW = x^T @ g
-with both operands in the compute dtype and float32 accumulation, as the forward does.
+`dense` computes dx = g @ W^T and dW = x^T @ g with both operands in the compute dtype and
+float32 accumulation, as the forward does. Autodiff instead (a) builds dW of a matmul vmapped
+over samples as one dot contracting two transposed copies, which XLA:CPU runs outside its
+matmul library, and (b) in bfloat16 runs every backward dot in float32 (the cotangent of a
+float32 output is float32).
 
 Under `jax.vmap` a custom VJP's backward is vmapped too, which would turn dW into one small
-dot per sample plus a sum. `weight_gradient` has its own batching rule: when the weight is
-shared across the vmapped axis it folds that axis into the contraction (one long dot, no
-per-sample copies); when the weight itself is batched (e.g. vmapped over parameters) it
-returns one gradient per element. Nested vmaps fold level by level.
+dot per sample plus a sum. `weight_gradient` therefore has its own batching rule: a vmapped
+axis that the weight does not have is folded into the contraction (one long dot); one that
+the weight has (e.g. an ensemble) keeps one gradient per element. Nested vmaps fold level by
+level.
 
-Reverse mode only (jax.grad, jax.vjp, jax.jacrev, and jax.grad of a gradient); forward mode
-(jax.jvp, jax.jacfwd, jax.hessian) through these matmuls is not supported, as for any
-jax.custom_vjp.
-Measured on the 2-core CPU, gradient of a vmapped FFN (16 x 2400 rows, 256 -> 1024 -> 256):
-float32 2.54 -> 1.04 s, bfloat16 2.44 -> 0.72 s against autodiff. In bfloat16 the weight
-gradient's dot runs in the matmul library on an explicit transposed copy of its narrower
-operand (`_rows_transposed`): the reference-size bfloat16 training step 3.85 -> 3.38 s
-(in-process A/B, batch 16), and 3.83 -> 3.62 s more once that copy read its (batch, ...)
-operand through a merge-only reshape.
+XLA:CPU folds a plain transpose into the dot that consumes it, and its bfloat16 matmul
+library (YNNPACK) takes only row-major operands, so such a bfloat16 dot is run by XLA itself
+in float32 on converted copies. `kept_transpose` writes a transpose so that XLA keeps it a
+copy of its own, and the dot stays in the library.
+
+Reverse mode only (jax.grad, jax.vjp, jax.jacrev, and jax.grad of a gradient): forward mode
+through a jax.custom_vjp raises. The reference set (kernels.reference) has no such limit.
 """
 from __future__ import annotations
 
@@ -31,16 +29,7 @@ import jax
 import jax.numpy as jnp
 from jax import custom_batching
 
-
-def accumulation_dtype(dtype):
-    """The matmul accumulation dtype for operands of `dtype`: float32, or float64 for float64
-    operands (gradient checks with jax_enable_x64)."""
-    return jnp.promote_types(dtype, jnp.float32)
-
-
-def accumulated_matmul(a, b):
-    """a @ b (jnp.matmul ranks) accumulated and returned in accumulation_dtype(a.dtype)."""
-    return jnp.matmul(a, b, preferred_element_type=accumulation_dtype(a.dtype))
+from dtpp_jax.model.kernels.common import accumulated_matmul, accumulation_dtype, cast_einsum
 
 
 def _folded(x):
@@ -100,10 +89,9 @@ def _rows_transposed(a):
     """a (..., F) -> (F, rows), every leading axis a row, as a kept copy (see kept_transpose).
 
     For three or more axes the leading axis is kept as is and only the middle ones merged,
-    (d0, rest, F) -> (F, d0, rest): XLA:CPU's loop emitter is ~10x slower on a transpose
-    whose input reshape both merges and splits axes (e.g. (16, 10, 30, 8, 256) seen as
-    (2, 19200, 256): 78-89 ms against 8-12 ms on one core for 19.6 MB), which folding first
-    and then splitting the rows produced."""
+    (d0, rest, F) -> (F, d0, rest): XLA:CPU's loop emitter is several times slower on a
+    transpose whose input reshape both merges and splits axes (e.g. (16, 10, 30, 8, 256)
+    read as (2, 19200, 256)), which folding first and then splitting the rows produces."""
     if a.ndim <= 2:
         return _transposed_copy(_folded(a))
     by_lead = jnp.reshape(a, (a.shape[0], -1, a.shape[-1]))
@@ -115,10 +103,9 @@ def _folded_weight_gradient(x, g, weight):
     del weight
     if x.dtype != jnp.bfloat16 or g.dtype != jnp.bfloat16:
         # float32: XLA's own dot takes the transposed operand directly, faster than a copy
-        # plus the library's dot (reference-size training step 5.2 vs 5.9 s).
+        # plus the library's dot.
         return accumulated_matmul(_folded(x).T, _folded(g))
-    # Transpose the narrower operand (fewer bytes to copy). (Splitting the long contraction
-    # into row chunks, one batched dot and a sum, made the training step 19 % slower.)
+    # Transpose the narrower operand (fewer bytes to copy).
     if x.shape[-1] <= g.shape[-1]:
         return accumulated_matmul(_rows_transposed(x), _folded(g))
     # dW^T = g^T x, transposed back: the barrier stops XLA from folding that transpose into
@@ -194,14 +181,10 @@ def batched_matmul(a, b, compute_dtype=jnp.float32):
     """a (H, Q, N) @ b (H, N, D) -> (H, Q, D) float32 per leading index (e.g. attention
     weights times values per head), operands cast to `compute_dtype`, float32 accumulation.
 
-    For bfloat16 (the encoder attention and decoder.scene_attention_mix use it only then;
-    training's scene attention is dropped_attention, with its own reverse rule). Reverse rule:
-    da = g @ b^T and db = (g^T @ a)^T, g^T being a transposed copy of the small cotangent;
-    autodiff's db = a^T g would convert the large `a` to float32 for XLA's own dot. (In
-    scene_attention_mix XLA still runs da in float32: its g arrives transposed; a kept copy of
-    the mix's output fixes that but did not speed up the training step when the training step
-    used the mix.)
-    No weights are shared, so vmap batches it like any matmul."""
+    Used in bfloat16 by the encoder attention (attention_logits, attention_mix). Reverse
+    rule: da = g @ b^T and db = (g^T @ a)^T, g^T being a kept transposed copy of the small
+    cotangent; autodiff's db = a^T g would convert the large `a` to float32 for XLA's own
+    dot. No weights are shared, so vmap batches it like any matmul."""
     return _forward(a, b, compute_dtype)[0]
 
 
@@ -217,5 +200,36 @@ def _batched_bwd(compute_dtype, residuals, g):
 
 batched_matmul.defvjp(_matmul_fwd, _batched_bwd)
 
-__all__ = ["accumulated_matmul", "accumulation_dtype", "batched_matmul", "dense",
-           "kept_transpose", "weight_gradient"]
+
+def _canonical_attention(lhs, rhs, compute_dtype):
+    """(B, H, Q, X) @ (B, H, X, Y) -> (B, H, Q, Y) as one batched_matmul over B * H."""
+    batch, heads = lhs.shape[:2]
+    flat = lambda x: jnp.reshape(x, (batch * heads,) + x.shape[2:])  # noqa: E731
+    out = batched_matmul(flat(lhs), flat(rhs), compute_dtype)
+    return jnp.reshape(out, (batch, heads) + out.shape[1:])
+
+
+def attention_logits(q, k, compute_dtype=jnp.float32):
+    """Self-attention logits per head: q (B, Q, H, dh), k (B, K, H, dh) -> (B, H, Q, K)
+    float32. In bfloat16 a batched_matmul over (B * H) on kept copies in canonical order
+    (written as an einsum, XLA folds the head transposes into the dot and runs it in
+    float32); in float32 the einsum."""
+    if jnp.dtype(compute_dtype) != jnp.bfloat16:
+        return cast_einsum("bqhd,bkhd->bhqk", q, k, compute_dtype)
+    lhs = kept_transpose(q.astype(compute_dtype), (0, 2, 1, 3))  # (B, H, Q, dh)
+    rhs = kept_transpose(k.astype(compute_dtype), (0, 2, 3, 1))  # (B, H, dh, K)
+    return _canonical_attention(lhs, rhs, compute_dtype)
+
+
+def attention_mix(probs, values, compute_dtype=jnp.float32):
+    """Attention weights times values: probs (B, H, Q, K), values (B, K, H, dh)
+    -> (B, Q, H, dh) float32; bfloat16 as in attention_logits."""
+    if jnp.dtype(compute_dtype) != jnp.bfloat16:
+        return cast_einsum("bhqk,bkhd->bqhd", probs, values, compute_dtype)
+    rhs = kept_transpose(values.astype(compute_dtype), (0, 2, 1, 3))  # (B, H, K, dh)
+    out = _canonical_attention(probs.astype(compute_dtype), rhs, compute_dtype)
+    return jnp.transpose(out, (0, 2, 1, 3))
+
+
+__all__ = ["attention_logits", "attention_mix", "batched_matmul", "dense", "kept_transpose",
+           "weight_gradient"]

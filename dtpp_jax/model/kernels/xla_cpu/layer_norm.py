@@ -4,17 +4,13 @@ reverse rule whose per-row sums are matrix-vector products.
 With xhat = (x - mean) * rstd and y = xhat * s + b, the input gradient is
     dx = rstd * (g s - mean_D(g s) - xhat * mean_D(g s xhat)),
 and here the two row means are the matvecs g @ s / D and (g xhat) @ s / D, while ds and db are
-the column sums of g xhat and g. Why: autodiff's row sums reduce g * s and g * s * xhat, and
+the column sums of g xhat and g. Autodiff's row sums reduce g * s and g * s * xhat, and
 XLA:CPU hands those reductions to YNNPACK fusions that need every operand at full size, so it
-writes the scale and 1/std broadcast to (rows, D) (~4-6 ms each per stage-2 LayerNorm at batch
-16) and reads them again; a matvec takes s as it is. The forward is the plain one (it saves
-xhat and rstd). Measured (bf16 reference-size training step, batch 16, 2 cores, in-process
-A/Bs of 8 rounds): 2.40 -> 2.30 s and 2.38 -> 2.30 s (faster in 8 of 8 and 7 of 8 rounds),
-XLA's temporaries 2.73 -> 2.24 GiB. Also tried: the forward's mean and variance as matvecs
-(no faster), and ds, db as ones-vector products (x1.12: YNNPACK's column reductions are faster).
+writes the scale and 1/std broadcast to (rows, D) and reads them again; a matvec takes s as it
+is. The forward is the reference one (it saves xhat and rstd).
 
-Reverse mode only (jax.grad, jax.vjp, and jax.grad of a gradient); forward mode (jax.jvp,
-jax.jacfwd) through it is not supported, as for the model's other custom_vjp layers.
+Reverse mode only (jax.grad, jax.vjp, and jax.grad of a gradient), as for the set's other
+custom_vjp kernels.
 """
 from __future__ import annotations
 
@@ -24,8 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from dtpp_jax.model.broadcast import along_last
-
-LAYER_NORM_EPS = 1e-5  # PyTorch's default, which the reference uses
+from dtpp_jax.model.kernels.reference import LAYER_NORM_EPS
 
 
 def _rows(x):
@@ -78,4 +73,4 @@ def _layer_norm_bwd(eps, residuals, g):
 
 _layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
 
-__all__ = ["LAYER_NORM_EPS", "layer_norm"]
+__all__ = ["layer_norm"]
