@@ -59,14 +59,20 @@ def init_state(cfg: Config, optimizer, key) -> dict:
             "step": jnp.zeros((), jnp.int32), "key": run_key}
 
 
-def abstract_state(cfg: Config, optimizer) -> dict:
-    """The training state's structure (jax.ShapeDtypeStruct leaves) without initialising."""
+def abstract_state(cfg: Config, optimizer, sharding: NamedSharding | None = None) -> dict:
+    """The training state's structure (jax.ShapeDtypeStruct leaves) without initialising;
+    with `sharding` every leaf carries it (a restore then places the state there, as a
+    multi-process run needs)."""
     from dtpp_jax.model.api import param_shapes
 
     params = param_shapes(cfg)
-    return {"params": params, "opt_state": jax.eval_shape(optimizer.init, params),
-            "step": jax.ShapeDtypeStruct((), jnp.int32),
-            "key": jax.eval_shape(lambda: jax.random.PRNGKey(0))}
+    state = {"params": params, "opt_state": jax.eval_shape(optimizer.init, params),
+             "step": jax.ShapeDtypeStruct((), jnp.int32),
+             "key": jax.eval_shape(lambda: jax.random.PRNGKey(0))}
+    if sharding is None:
+        return state
+    return jax.tree_util.tree_map(
+        lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding), state)
 
 
 def data_mesh() -> Mesh:
@@ -99,19 +105,71 @@ def enable_compilation_cache() -> None:
 
 
 def maybe_init_distributed() -> None:
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") and os.environ.get("JAX_NUM_PROCESSES"):
-        # jax reads only the coordinator address from the environment.
-        process_id = os.environ.get("JAX_PROCESS_ID")
-        jax.distributed.initialize(num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
-                                   process_id=None if process_id is None else int(process_id))
+    """Join a multi-process run when JAX_COORDINATOR_ADDRESS (host:port of process 0) and
+    JAX_NUM_PROCESSES are set, with this process's JAX_PROCESS_ID (0..N-1; unset only where
+    jax.distributed detects it, e.g. SLURM). Cross-process CPU collectives use gloo (jax's
+    default). Call before the first JAX computation; a second call does nothing."""
+    if not (os.environ.get("JAX_COORDINATOR_ADDRESS") and os.environ.get("JAX_NUM_PROCESSES")):
+        return
+    if jax.distributed.is_initialized():
+        return
+    # jax reads only the coordinator address from the environment.
+    jax.distributed.initialize(num_processes=_int_env("JAX_NUM_PROCESSES"),
+                               process_id=_int_env("JAX_PROCESS_ID"))
+
+
+def _int_env(name: str) -> int | None:
+    value = os.environ.get(name)
+    if value is None or value == "":
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"environment variable {name}={value!r}: expected an integer") from None
+
+
+def process_rows(sharding: NamedSharding, batch_size: int) -> np.ndarray:
+    """The rows of a global batch of `batch_size` that this process's devices hold, in the
+    order jax.make_array_from_process_local_data expects (ascending):
+    (batch_size * local devices / all devices,) int; one process: arange(batch_size)."""
+    bounds = {index[0].indices(batch_size)
+              for index in sharding.addressable_devices_indices_map((batch_size,)).values()}
+    return np.concatenate([np.arange(*b) for b in sorted(bounds)])
+
+
+def replicate(tree, sharding: NamedSharding):
+    """A pytree of arrays (the same values in every process) -> copies on `sharding`. Goes
+    through host memory: jax.device_put of an array committed to one device onto a sharding
+    over several processes gives an array whose addressable shards cannot be read, so orbax
+    cannot save it."""
+    return jax.device_put(jax.device_get(tree), sharding)
+
+
+def shard_batch(batch, sharding: NamedSharding):
+    """A global batch (pytree of host arrays [B, ...], the same in every process) -> jax
+    Arrays [B, ...] sharded over the batch axis. Each process feeds only its own rows
+    (process_rows), so over N processes the global batch is the 1-process batch."""
+    leaves = jax.tree_util.tree_leaves(batch)
+    batch_size = leaves[0].shape[0]
+    if any(leaf.shape[:1] != (batch_size,) for leaf in leaves):
+        raise ValueError(f"batch leaves must share the leading batch axis {batch_size}: "
+                         f"{[leaf.shape for leaf in leaves]}")
+    rows = process_rows(sharding, batch_size)
+    local = jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], batch)
+    global_shapes = jax.tree_util.tree_map(lambda x: (batch_size, *x.shape[1:]), batch)
+    return jax.make_array_from_process_local_data(sharding, local, global_shapes)
 
 
 class MetricsLog:
-    """metrics.jsonl (+ TensorBoard when tensorboardX is importable)."""
+    """metrics.jsonl (+ TensorBoard when tensorboardX is importable). With enabled=False
+    (every process but the first of a multi-process run) nothing is written."""
 
-    def __init__(self, workdir: Path):
+    def __init__(self, workdir: Path, *, enabled: bool = True):
         self.path = workdir / "metrics.jsonl"
+        self.enabled = enabled
         self.writer = None
+        if not enabled:
+            return
         try:
             from tensorboardX import SummaryWriter
 
@@ -120,6 +178,8 @@ class MetricsLog:
             pass
 
     def write(self, step: int, split: str, metrics: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
         row = {"step": step, "split": split, "time": time.time(),
                **{k: float(v) for k, v in metrics.items()}}
         with self.path.open("a") as f:
@@ -130,7 +190,7 @@ class MetricsLog:
 
     def truncate_after(self, step: int) -> None:
         """Drop rows logged after `step` (a resumed run rewrites them)."""
-        if not self.path.exists():
+        if not self.enabled or not self.path.exists():
             return
         rows = [line for line in self.path.read_text().splitlines()
                 if line and json.loads(line)["step"] <= step]
@@ -152,7 +212,7 @@ def evaluate_split(evaluate, params, dataset, batch_size: int, max_batches: int,
     for b, batch in enumerate(shards.batches(dataset, batch_size, seed=0, epoch=0)):
         if b >= max_batches:
             break
-        metrics = jax.device_get(evaluate(params, jax.device_put(batch, sharding), key))
+        metrics = jax.device_get(evaluate(params, shard_batch(batch, sharding), key))
         for k, v in metrics.items():
             totals[k] = totals.get(k, 0.0) + float(v)
         count += 1
@@ -178,21 +238,25 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     replicated = NamedSharding(mesh, PartitionSpec())
     mngr = checkpoint.manager(workdir_path / "checkpoints")
     state = init_state(cfg, optimizer, jax.random.PRNGKey(cfg.seed))
-    log = MetricsLog(workdir_path)
+    # Every process saves checkpoints (orbax coordinates them); only the first writes logs.
+    primary = jax.process_index() == 0
+    log = MetricsLog(workdir_path, enabled=primary)
     record = {"config": to_dict(cfg), "data_index": train_set.index, "data_dir": str(data_dir)}
     start = 0
     if resume and checkpoint.latest_step(mngr) is not None:
-        state, _ = checkpoint.restore(mngr, abstract_state(cfg, optimizer))
+        state, _ = checkpoint.restore(mngr, abstract_state(cfg, optimizer, replicated))
         start = int(state["step"])
         log.truncate_after(start)
         print(f"resumed from step {start} in {mngr.directory}")
-    elif not resume and log.path.exists():
+    elif not resume and primary and log.path.exists():
         log.path.unlink()
-    (workdir_path / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    if primary:
+        (workdir_path / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     started, last = time.perf_counter(), {}
     # Commit the state to its sharding once, so the first and later calls (which see the
     # step's own outputs) share one compiled program.
-    params, opt_state = jax.device_put((state["params"], state["opt_state"]), replicated)
+    params, opt_state, base_key = replicate(
+        (state["params"], state["opt_state"], state["key"]), replicated)
     print(f"data-parallel over {mesh.size} device(s): {[str(d) for d in mesh.devices.flat]}",
           flush=True)
     progress = TrainingProgress(cfg.name, total_steps, start, options.time_limit_s)
@@ -201,9 +265,9 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
         epoch, offset = divmod(step, steps_per_epoch)
         for batch in shards.batches(train_set, batch_size, seed=cfg.seed, epoch=epoch,
                                     start_batch=offset):
-            key = jax.random.fold_in(state["key"], step)
+            key = jax.random.fold_in(base_key, step)
             params, opt_state, metrics = step_fn(params, opt_state,
-                                                 jax.device_put(batch, batch_sharding), key)
+                                                 shard_batch(batch, batch_sharding), key)
             step += 1
             if step % options.log_every == 0 or step == total_steps:
                 last = jax.device_get(metrics)
@@ -219,8 +283,9 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
             out_of_time = (options.time_limit_s > 0
                            and time.perf_counter() - started > options.time_limit_s)
             if step % options.checkpoint_every == 0 or step == total_steps or out_of_time:
+                # Replicated like the parameters: orbax saves only global arrays.
                 state = {"params": params, "opt_state": opt_state,
-                         "step": jnp.asarray(step, jnp.int32), "key": state["key"]}
+                         "step": replicate(np.int32(step), replicated), "key": base_key}
                 checkpoint.save(mngr, step, state, {**record, "step": step})
             if os.environ.get("DTPP_FAULT_KILL_AT_STEP") == str(step):
                 os.kill(os.getpid(), signal.SIGKILL)  # fault injection for the resume test
@@ -230,7 +295,8 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
             print(f"time limit reached after {step} steps")
             break
     progress.close()
-    plot_curves(log.path, workdir_path / "curves.png")
+    if primary:
+        plot_curves(log.path, workdir_path / "curves.png")
     return {k: float(v) for k, v in last.items()}
 
 
@@ -340,6 +406,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 def main(argv=None) -> None:
     args = parse_args(argv)
     set_cpu_devices(args.cpu_devices)  # before the first JAX computation
+    maybe_init_distributed()  # before configs.load, which asks jax for its backend
     enable_compilation_cache()
     cfg = config_from_args(args)
     options = RunOptions(steps=args.steps, eval_every=args.eval_every,
