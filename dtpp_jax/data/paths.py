@@ -22,6 +22,11 @@ for nuPlan feature files, the world frame in the closed-loop simulator):
    curvature: sum of |curvature| (1/m) over the 0.1 m samples of the first `COST_WINDOW_M`
      (ten times the total turning in rad), which penalises abrupt joins.
    The cheapest join is kept per chain (a chain that ends within 5 m of the ego gives none).
+   With `route_first` (the closed-loop world), a chain also pays
+       OFF_ROUTE_WEIGHT * (metres of the chain past its first non-route lane) / MAX_PATH_LENGTH_M
+   so that the path that follows the route's lanes ranks first: at an intersection every
+   connector the ego's box touched is a route lane, and the sharper turn the expert took
+   otherwise loses to a straighter connector on curvature alone.
 5. Paths of at least `MIN_PATH_LENGTH_M` are kept when any exists; geometric duplicates are
    dropped; the P = scene_cfg.num_paths cheapest remain, resampled at planner_cfg.path_spacing
    into (P, S, 4) [x, y, yaw, curvature] with a prefix validity mask. Missing rows are padding
@@ -42,6 +47,7 @@ MAX_PATH_LENGTH_M = 120.0
 MIN_PATH_LENGTH_M = 60.0
 JOIN_TARGETS_M = (5.0, 10.0, 15.0, 20.0)
 OBSTACLE_WEIGHT = 10.0
+OFF_ROUTE_WEIGHT = 10.0  # a chain wholly off the route costs as much as a blocked one
 LATERAL_WEIGHT = 1.0
 CURVATURE_WEIGHT = 0.1
 OBSTACLE_CLEARANCE_M = 1.5
@@ -457,7 +463,8 @@ def build_paths_from_polylines(polylines: Sequence[np.ndarray],
                                ego_pose: np.ndarray,
                                obstacles: np.ndarray | None, *,
                                scene_cfg: SceneConfig, planner_cfg: PlannerConfig,
-                               route_lanes: Sequence[int] | None = None) -> ReferencePaths:
+                               route_lanes: Sequence[int] | None = None,
+                               route_first: bool = False) -> ReferencePaths:
     """Reference paths from lane centre lines (module docstring for the method and cost).
 
     Args:
@@ -468,6 +475,8 @@ def build_paths_from_polylines(polylines: Sequence[np.ndarray],
       ego_pose: (3,) x, y (m), yaw (rad) in the frame of the polylines.
       obstacles: (n, 2) x, y (m) of obstacles, or None.
       route_lanes: lanes preferred at forks (default: start_candidates).
+      route_first: add the off-route term to the cost (needs route lanes; off by default,
+        which reproduces the reference's paths).
     Returns: ReferencePaths with P = scene_cfg.num_paths, S = scene_cfg.path_samples, in the
       frame of the inputs. Raises ValueError naming the bad argument and its expected shape.
     """
@@ -497,7 +506,7 @@ def build_paths_from_polylines(polylines: Sequence[np.ndarray],
     route = set(int(j) for j in (route_lanes if route_lanes is not None
                                  else start_candidates or []))
     candidates = _candidates(starts, lanes, lengths, successors, route, usable, ego,
-                             obstacles, spacing)
+                             obstacles, spacing, route_first=route_first and bool(route))
     if not candidates:
         straight = _straight_path(ego, spacing)
         candidates = [(_straight_cost(straight, obstacles), straight)]
@@ -506,8 +515,9 @@ def build_paths_from_polylines(polylines: Sequence[np.ndarray],
 
 
 def _candidates(starts, lanes, lengths, successors, route, usable, ego, obstacles,
-                spacing) -> list[tuple[float, np.ndarray]]:
-    """(cost, path (M, 2)) of the cheapest join for every lane chain from every start lane."""
+                spacing, *, route_first: bool = False) -> list[tuple[float, np.ndarray]]:
+    """(cost, path (M, 2)) of the cheapest join for every lane chain from every start lane
+    (plus the off-route term when route_first)."""
     found = []
     keep = int(round(MAX_PATH_LENGTH_M / spacing)) + 1
     for lane, k_on_lane, _ in starts:
@@ -518,9 +528,24 @@ def _candidates(starts, lanes, lengths, successors, route, usable, ego, obstacle
             near = slice(max(k_on_lane - 20, 0), min(k_on_lane + 21, len(centre)))
             k0 = near.start + int(np.argmin(np.linalg.norm(centre[near] - ego[:2], axis=1)))
             best = _best_join(centre[: k0 + keep], k0, ego, obstacles, spacing)
+            if best is not None and route_first:
+                best = (best[0] + OFF_ROUTE_WEIGHT * _off_route_m(chain, reach, lengths, route)
+                        / MAX_PATH_LENGTH_M, best[1])
             if best is not None:
                 found.append(best)
     return found
+
+
+def _off_route_m(chain: list[int], reach_start: float, lengths: np.ndarray,
+                 route: set[int]) -> float:
+    """Metres (<= MAX_PATH_LENGTH_M) of a chain ahead of the ego from its first lane that
+    is not on the route; reach_start: length of the start lane left ahead of the ego."""
+    reach = np.cumsum([reach_start] + [lengths[j] for j in chain[1:]])  # end of each lane
+    begins = np.concatenate([[0.0], reach[:-1]])
+    off = [b for lane, b in zip(chain, begins) if lane not in route]
+    if not off:
+        return 0.0
+    return float(max(0.0, min(reach[-1], MAX_PATH_LENGTH_M) - min(off[0], MAX_PATH_LENGTH_M)))
 
 
 def _select(candidates: list[tuple[float, np.ndarray]], count: int, spacing: float

@@ -9,12 +9,15 @@ Names (PLANNERS):
   tpp                TPP-style: the same tree and predictor, no pruning (as in the paper's
                      ablation table) and a fixed hand-written cost (`tpp_cost_weights`);
   constant_velocity  straight ahead at the current speed;
-  idm                IDM along scene.paths[0] (eval/baselines.py);
-  pdm_closed         PDM-Closed-style rule planner (eval/baselines.py);
+  idm                IDM along the route centreline (eval/baselines/);
+  pdm_closed         PDM-Closed-style rule planner (eval/baselines/);
   log_replay         the logged expert future.
 Baselines ignore `params` and `key`. A plan that is not finite, or a planner without a usable
-input (no reference path, no tree leaf), falls back to constant velocity where it has no
-plan of its own and reports valid = False.
+input (no reference path, no complete tree leaf), falls back to the safe plan
+(planner.fallback.stopping_plan: brake at cfg.planner.fallback_decel to a stop along the best
+node's path, the best reference path, or straight ahead) and reports valid = False.
+In closed loop the tree planners also see the previous step's plan (PlannerInput
+previous_plan) for the switching term (cfg.planner.switching_weight).
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from flax import struct
 from dtpp_jax import model
 from dtpp_jax.config import Config, ModelConfig
 from dtpp_jax.eval import baselines
+from dtpp_jax.planner.fallback import stopping_plan
 from dtpp_jax.planner.plan import plan as dtpp_plan
 from dtpp_jax.scene import Scene
 
@@ -35,11 +39,14 @@ from dtpp_jax.scene import Scene
 class PlannerInput:
     """One scene to plan. scene: Scene in the ego frame at t = 0 (rear axle origin, heading 0);
     expert: (80, 3) logged ego future x, y, heading (ego frame; used by log replay only);
-    expert_valid: (80,) bool."""
+    expert_valid: (80,) bool; previous_plan: (80, 3) the last step's plan in this ego frame
+    (closed loop; None open loop); previous_valid: () bool, None with it."""
 
     scene: Scene
     expert: Any
     expert_valid: Any
+    previous_plan: Any = None
+    previous_valid: Any = None
 
 
 @struct.dataclass
@@ -84,21 +91,36 @@ def constant_velocity_plan(scene: Scene, *, cfg: Config) -> jax.Array:
     return jnp.stack([speed * times, zeros, zeros], axis=-1)
 
 
-def _guarded(plan, usable, valid, scene: Scene, *, cfg: Config) -> PlannerResult:
-    """Use `plan` (80, 3) where `usable` and finite, else constant velocity; valid () bool
+def safe_plan(scene: Scene, *, cfg: Config, path_index=None) -> jax.Array:
+    """(80, 3) the fallback: brake at cfg.planner.fallback_decel to a stop along path
+    `path_index` () (default: the best usable one), else straight ahead."""
+    speed = jnp.hypot(scene.ego_past[-1, 3], scene.ego_past[-1, 4]).astype(jnp.float32)
+    return stopping_plan(scene.paths, scene.paths_valid, speed, steps=cfg.scene.future_steps,
+                         decel=cfg.planner.fallback_decel, spacing=cfg.planner.path_spacing,
+                         dt=cfg.scene.dt, path_index=path_index)
+
+
+def _guarded(plan, usable, valid, scene: Scene, *, cfg: Config, path_index=None
+             ) -> PlannerResult:
+    """Use `plan` (80, 3) where `usable` and finite, else the safe plan; valid () bool
     additionally requires both."""
     usable = usable & jnp.all(jnp.isfinite(plan))
-    fallback = constant_velocity_plan(scene, cfg=cfg)
+    fallback = safe_plan(scene, cfg=cfg, path_index=path_index)
     return PlannerResult(plan=jnp.where(usable, plan, fallback), valid=valid & usable)
 
 
 def _tree_planner(*, cfg: Config, prune: bool, weights=None) -> PlannerFn:
     def planner(params, inputs: PlannerInput, key) -> PlannerResult:
         out = dtpp_plan(params, inputs.scene, cfg=cfg, key=key, prune=prune,
-                        weights_override=weights)
-        # Without a complete leaf the tree holds its best node's end pose (its own fallback).
-        has_node = jnp.any(out.tree.kept_valid)
-        return _guarded(out.plan, has_node, out.tree.plan_complete, inputs.scene, cfg=cfg)
+                        weights_override=weights, previous_plan=inputs.previous_plan,
+                        previous_valid=inputs.previous_valid)
+        # Without a complete leaf (the tree would stop dead at its best node's end), brake
+        # along the best node's path; without any node, along the best path.
+        tree = out.tree
+        node_path = jnp.where(jnp.any(tree.kept_valid),
+                              tree.first_stage.path_index[tree.best_first_stage], 0)
+        return _guarded(out.plan, tree.plan_complete, tree.plan_complete, inputs.scene,
+                        cfg=cfg, path_index=node_path)
 
     return planner
 

@@ -125,3 +125,61 @@ def save_rollout_figure(path: str | Path, rollouts: list[dict], *, columns: int 
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_decision(ax, scene, plan, output=None, *, title: str | None = None) -> None:
+    """What a closed-loop planner saw and chose at one step, in that step's ego frame: the
+    map, the reference paths (dashed: path 0 black, others grey), the tree when `output`
+    (planner.plan.PlanOutput) is given (plot_tree's colours), and the plan (80, 3) red."""
+    if output is not None:
+        plot_tree(ax, scene, output, title=title)
+    else:
+        _draw_map(ax, scene)
+        plan = np.asarray(plan)
+        ax.plot(plan[:, 0], plan[:, 1], color="tab:red", lw=2.2, zorder=4, label="plan")
+        ax.scatter([0], [0], marker="s", color="tab:red", zorder=6)
+        ax.set_aspect("equal")
+        ax.set_xlim(-30, 60)
+        ax.set_ylim(-45, 45)
+        if title:
+            ax.set_title(title, fontsize=9)
+    paths, valid = np.asarray(scene.paths), np.asarray(scene.paths_valid)
+    for p, (path, mask) in enumerate(zip(paths, valid)):
+        if mask.any():
+            ax.plot(path[mask, 0], path[mask, 1], "--", color="k" if p == 0 else "0.45",
+                    lw=0.9, zorder=3, label=f"path {p}")
+    ax.legend(fontsize=6, loc="upper left")
+
+
+def save_failure_figure(path: str | Path, items: list[dict]) -> None:
+    """One row per failing test: the rollout (save_rollout_figure's item keys, plus 'step'
+    (int) and optionally 'route' (R, 2)) with the failing step marked, and the decision there
+    (plot_decision: item keys 'scene', 'plan' (80, 3) ego frame, optional 'output')."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(max(len(items), 1), 2, figsize=(11, 5 * max(len(items), 1)),
+                             squeeze=False)
+    for (left, right), item in zip(axes, items):
+        step = int(item["step"])
+        for lane, mask in zip(np.asarray(item["lanes"]), np.asarray(item["lanes_valid"])):
+            if mask.any():
+                left.plot(lane[mask, 0], lane[mask, 1], color="0.85", lw=0.7, zorder=0)
+        if "route" in item:
+            route = np.asarray(item["route"])
+            left.plot(route[:, 0], route[:, 1], ":", color="tab:olive", lw=1.2, label="route")
+        expert, ego = np.asarray(item["expert"]), np.asarray(item["ego"])
+        left.plot(expert[:, 0], expert[:, 1], "--", color="tab:green", lw=1.4, label="expert")
+        left.plot(ego[:, 0], ego[:, 1], color="tab:red", lw=2.0, label="ego (simulated)")
+        left.scatter(ego[step, 0], ego[step, 1], s=60, marker="x", color="k", zorder=6,
+                     label=f"step {step}")
+        reach = float(np.ptp(np.concatenate([ego[:, :2], expert[:, :2]]), axis=0).max()) / 2 + 20
+        centre = 0.5 * (ego[:, :2].min(axis=0) + ego[:, :2].max(axis=0))
+        left.set_xlim(centre[0] - reach, centre[0] + reach)
+        left.set_ylim(centre[1] - reach, centre[1] + reach)
+        left.set_aspect("equal")
+        left.set_title(item.get("title", ""), fontsize=9)
+        left.legend(fontsize=6)
+        plot_decision(right, item["scene"], item["plan"], item.get("output"),
+                      title=f"step {step}: what the planner saw and chose (ego frame)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

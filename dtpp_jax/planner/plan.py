@@ -86,12 +86,15 @@ def run_tree(params, scene: Scene, encoding, *, cfg: Config, key=None, dropout_k
 
 
 def plan(params, scene: Scene, *, cfg: Config, key=None, prune: bool = True,
-         weights_override=None) -> PlanOutput:
+         weights_override=None, previous_plan=None, previous_valid=None) -> PlanOutput:
     """Plan one scene: the chosen 8 s trajectory and the whole tree (see PlanOutput).
 
     params: model parameters (model.init_params or model.import_reference_state);
     scene: one Scene (vmap for batches); key: only for Gumbel child selection.
+    previous_plan (80, 3) / previous_valid (): the last closed-loop plan in this ego frame,
+    for the switching term (cfg.planner.switching_weight; planner.tree.expand_tree).
     """
     encoding = model.encode(params, scene, cfg=cfg)
     return run_tree(params, scene, encoding, cfg=cfg, key=key, prune=prune,
-                    weights_override=weights_override)
+                    weights_override=weights_override, previous_plan=previous_plan,
+                    previous_valid=previous_valid)

@@ -81,7 +81,8 @@ def expand_tree(score_stage1_fn: ScoreFn, score_stage2_fn: ScoreFn, paths: jax.A
                 paths_valid: jax.Array, v0: Any, a0: Any, speed_limit: Any, *,
                 cfg: PlannerConfig, key: jax.Array | None = None, prune: bool = True,
                 first: Branches | None = None,
-                force_keep: tuple[Any, Any] | None = None) -> TreeOutput:
+                force_keep: tuple[Any, Any] | None = None,
+                previous_plan: Any = None, previous_valid: Any = None) -> TreeOutput:
     """Build, score and solve the two-stage tree of one scene (vmap over scenes).
 
     Args:
@@ -94,11 +95,19 @@ def expand_tree(score_stage1_fn: ScoreFn, score_stage2_fn: ScoreFn, paths: jax.A
         inputs (the training step finds its label first); None computes them.
       force_keep: (node () int32 stage-1 row, enabled () bool): teacher forcing; when
         enabled the node is kept (in the last kept slot if top-k missed it).
+      previous_plan: (80, 3) the last step's plan in this step's ego frame (closed loop),
+        previous_valid: () bool. With cfg.switching_weight > 0 every branch's score loses
+        switching_weight x its mean distance (m) to that plan (`switching_penalty`) before
+        pruning and the DP; the returned scores are the penalised ones.
     Returns: TreeOutput.
     """
     if first is None:
         first = first_stage_branches(paths, paths_valid, v0, a0, speed_limit, cfg=cfg)
     first_scores, first_aux = score_stage1_fn(first.traj, first.valid)
+    switching = previous_plan is not None and cfg.switching_weight > 0.0
+    if switching:
+        first_scores = first_scores - cfg.switching_weight * switching_penalty(
+            first.traj, previous_plan, previous_valid)
     num_kept = cfg.keep_nodes if prune else first.valid.shape[0]
     kept_index, kept_valid = masked_top_k(first_scores, first.valid, num_kept)
     if force_keep is not None:
@@ -107,6 +116,9 @@ def expand_tree(score_stage1_fn: ScoreFn, score_stage2_fn: ScoreFn, paths: jax.A
     second = second_stage_branches(paths, paths_valid, first.traj[kept_index], kept_valid,
                                    speed_limit, cfg=cfg, key=key)
     second_scores, second_aux = score_stage2_fn(second.traj, second.valid)
+    if switching:
+        second_scores = second_scores - cfg.switching_weight * switching_penalty(
+            second.traj, previous_plan, previous_valid)
     choice = tree_dp(first_scores[kept_index], kept_valid, second_scores, second.valid,
                      second.parent)
     best_first_stage = kept_index[choice.best_node]
@@ -119,6 +131,16 @@ def expand_tree(score_stage1_fn: ScoreFn, score_stage2_fn: ScoreFn, paths: jax.A
         node_valid=choice.node_valid, best_node=choice.best_node,
         best_first_stage=best_first_stage, best_child=choice.best_child, plan=plan,
         plan_complete=choice.best_child != NO_CHILD)
+
+
+def switching_penalty(traj: jax.Array, previous_plan: Any, previous_valid: Any) -> jax.Array:
+    """(M,) m: mean distance of each branch (M, T, 6) at t = 0.1 .. T/10 s to the previous
+    step's plan (80, 3), which is one step older: its pose k + 1 is due at this branch's
+    pose k. 0 where previous_valid () is False."""
+    steps = min(traj.shape[1], previous_plan.shape[0] - 1)
+    due = jnp.asarray(previous_plan, jnp.float32)[1:steps + 1, :2]
+    gap = jnp.linalg.norm(traj[:, :steps, :2] - due[None], axis=-1)
+    return jnp.where(previous_valid, jnp.mean(gap, axis=-1), 0.0)
 
 
 def _plan(node_traj: jax.Array, leaves: jax.Array, best_child: jax.Array, *,

@@ -15,7 +15,9 @@ rear axle, x forward, y left):
 - route lanes: the same, among the lanes on the expert route; crosswalks: the C nearest
   outlines within the radius.
 - paths: each world path re-cut at its sample nearest the ego (among samples heading within
-  90 degrees of the ego, when any), the next S samples, masked past the path's end.
+  90 degrees of the ego, when any), the next S samples, masked past the path's end. In closed
+  loop the search is confined to a window around the previous cut (`path_cut_index`), so a
+  path that curls back or runs past itself can neither jump ahead nor back.
 - speed limit: the lane under the ego's box centre (a point within ROUTE_MATCH_DISTANCE_M,
   heading within ROUTE_MATCH_HEADING_RAD; route lanes first), else the default.
 Units: metres, seconds, m/s, radians.
@@ -37,6 +39,8 @@ MAP_RADIUS_M = sn.MAP_RADIUS_M
 MISALIGNED_PENALTY_M = 1e4  # path samples heading away from the ego lose to aligned ones
 FAR = 1e9  # squared-distance stand-in for "not eligible" (finite: no inf arithmetic)
 RUN_SPARE = 8  # extra lane candidates whose runs are checked (see _lane_rows)
+CUT_BACK_SAMPLES = 50  # the re-cut may move back 5 m (the ego drifts back onto its path) ...
+CUT_AHEAD_SAMPLES = 400  # ... and on 40 m per step (more than 0.1 s at any speed)
 
 
 @struct.dataclass
@@ -80,7 +84,7 @@ def ego_history_row(x, y, heading, v, accel, yaw_rate):
 
 def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None = None, *,
              scene_cfg: SceneConfig = SceneConfig(), planner_cfg: PlannerConfig = PlannerConfig(),
-             rear_axle_offset_m: float = sn.REAR_AXLE_OFFSET_M) -> Scene:
+             rear_axle_offset_m: float = sn.REAR_AXLE_OFFSET_M, path_cut=None) -> Scene:
     """The planner's Scene at simulation step `step` (module docstring for every rule).
 
     Args:
@@ -92,6 +96,8 @@ def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None
         ego_history_row).
       objects: the other objects' ObjectWindow ending at `step` (reactive agents); None
         replays the log (log_objects).
+      path_cut: (P,) int32 world-path sample of each path's cut (`path_cut_index`); None
+        searches the whole path.
     Returns: Scene in the ego frame at `step`, shapes from scene_cfg.
     """
     history = _ego_columns(ego_history, scene_cfg.history_steps)
@@ -109,7 +115,9 @@ def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None
         world, pose, nearest, lights, world.lanes_valid[:, 0] & world.lane_on_route,
         scene_cfg.num_route_lanes, scene_cfg.route_points)
     crosswalks, crosswalks_valid = _crosswalks(world, pose, scene_cfg.num_crosswalks)
-    paths, paths_valid = _recut_paths(world, pose, scene_cfg.path_samples)
+    if path_cut is None:
+        path_cut = path_cut_index(world, pose)
+    paths, paths_valid = _recut_paths(world, pose, path_cut, scene_cfg.path_samples)
     return Scene(
         ego_past=jnp.concatenate([_to_frame(history[:, :2], pose),
                                   _wrap(history[:, 2:3] - pose[2]), history[:, 3:]], axis=-1),
@@ -303,15 +311,26 @@ def _crosswalks(world: SimScenario, pose, count: int):
 # -------------------------------------------------------------------------------- paths
 
 
-def _recut_paths(world: SimScenario, pose, samples: int):
-    """(P, S, 4) PATH_COLUMNS in the ego frame from the sample of each world path nearest the
-    ego on, and (P, S) prefix mask (past the world path's end: invalid)."""
-    total = world.paths.shape[1]
+def path_cut_index(world: SimScenario, pose, previous=None):
+    """(P,) int32 sample of each world path where the re-cut starts: the sample nearest the
+    rear-axle pose (3,) among those heading within 90 degrees of it (when any), searched in
+    [previous - CUT_BACK_SAMPLES, previous + CUT_AHEAD_SAMPLES] when `previous` (P,) int32
+    (the last step's cut) is given, else over the whole path."""
     aligned = jnp.abs(_wrap(world.paths[..., 2] - pose[2])) <= 0.5 * jnp.pi
     cost = jnp.sqrt(_squared_distance(world.paths[..., :2], pose))
-    cost = jnp.where(world.paths_valid,
-                     cost + jnp.where(aligned, 0.0, MISALIGNED_PENALTY_M), FAR)
-    first = jnp.argmin(cost, axis=1)  # (P,)
+    eligible = world.paths_valid
+    if previous is not None:
+        index = jnp.arange(world.paths.shape[1])[None, :]
+        eligible = eligible & (index >= previous[:, None] - CUT_BACK_SAMPLES) & (
+            index <= previous[:, None] + CUT_AHEAD_SAMPLES)
+    cost = jnp.where(eligible, cost + jnp.where(aligned, 0.0, MISALIGNED_PENALTY_M), FAR)
+    return jnp.argmin(cost, axis=1).astype(jnp.int32)
+
+
+def _recut_paths(world: SimScenario, pose, first, samples: int):
+    """(P, S, 4) PATH_COLUMNS in the ego frame from world-path sample `first` (P,) on, and
+    (P, S) prefix mask (past the world path's end: invalid)."""
+    total = world.paths.shape[1]
     index = first[:, None] + jnp.arange(samples)[None, :]  # (P, S)
     clipped = jnp.minimum(index, total - 1)
     rows = jnp.take_along_axis(world.paths, clipped[..., None], axis=1)

@@ -8,11 +8,13 @@
 
 Every step k (0 = t0; world step H + k):
 1. the planner's Scene from the simulated ego history (features.scene_at); objects from the
-   log (non-reactive) or from the simulated object window (reactive);
+   log (non-reactive) or from the simulated object window (reactive); the reference paths
+   re-cut near the last step's cut (features.path_cut_index), so they never jump;
 2. the expert: the logged ego future (80, 3) in the simulated ego's frame at k, masked past
    the log (masked poses are filled by constant-velocity extrapolation from the last logged
    pose, so a log-replay plan stays drivable at the log's end);
-3. the planner -> plan (80, 3) in the ego frame -> world frame;
+3. the planner (which also sees the last step's plan, for the tree planners' switching
+   term) -> plan (80, 3) in the ego frame -> world frame;
 4. the LQR tracker + bicycle follow the plan (`plan_reference`: the plan's own t = 0 pose,
    extrapolated back from its first two poses, heads the reference, so a plan that does not
    start at the ego, e.g. log replay, pulls the ego back onto itself);
@@ -23,13 +25,13 @@ Every step k (0 = t0; world step H + k):
 6. the ego metric row and every object's box are recorded.
 After the scan (T = num_steps + 1 rows, steps 0 .. num_steps) the metrics' Rollout is built:
 expert = the logged rear axle (filled as above), speed limit of the lane under the ego's box
-centre where known, route = world.route, and a MetricMap of the METRIC_LANES lanes nearest the
-simulated ego path with the world's per-point half widths where the source has them
-(world.lane_half_width_known) and `lane_half_width` (1.75 m) elsewhere, and the world's
-drivable polygons (road corridors near the logged path, sim.drivable_map) passed through: the
-drivable area is the union of the lane strips and those polygons. A lane counts as an
-intersection lane when it has a traffic light observed in the window, has two or more
-predecessors, or branches off a fork.
+centre where known (an intersection lane: the largest limit of its neighbours),
+route = world.route, and a MetricMap of the METRIC_LANES lanes nearest the simulated ego path
+with the world's per-point half widths where the source has them (world.lane_half_width_known)
+and `lane_half_width` (1.75 m) elsewhere, and the world's drivable polygons (road corridors
+near the logged path, sim.drivable_map) passed through: the drivable area is the union of the
+lane strips and those polygons. A lane counts as an intersection lane when it has a traffic
+light observed in the window, has two or more predecessors, or branches off a fork.
 Units: metres, seconds, m/s, radians; world frame of the SimScenario.
 """
 from __future__ import annotations
@@ -38,6 +40,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
@@ -70,6 +73,7 @@ class ClosedLoopOutput:
       plan_first_pose: (num_steps, 3) world pose of each plan at t = 0.1 s.
       plans: (ceil(num_steps / PLAN_EVERY), 80, 3) world-frame plans of steps 0, 10, 20, ...
       plan_valid: (num_steps,) bool, the planner's own plan was used (no fallback).
+      path_cut: (num_steps, P) int32 world-path sample where each step re-cut the paths.
       metrics: {name: MetricResult(value (), valid ())}, sim.metrics.METRICS.
       score: () closed-loop score in [0, 1].
       fallback_steps: () int32, steps whose plan was a fallback (~plan_valid).
@@ -83,6 +87,7 @@ class ClosedLoopOutput:
     plan_first_pose: Any
     plans: Any
     plan_valid: Any
+    path_cut: Any
     metrics: Any
     score: Any
     fallback_steps: Any
@@ -96,6 +101,9 @@ class _Carry:
     window: features.ObjectWindow | None  # reactive: the last H + 1 object steps
     agents: idm.IDMAgents | None
     plans: Any  # (ceil(num_steps / PLAN_EVERY), 80, 3)
+    path_cut: Any  # (P,) int32 world-path sample of each path's last re-cut
+    previous_plan: Any  # (80, 3) world frame, the last step's plan
+    previous_valid: Any  # () bool, False before the first plan
 
 
 def simulate(planner_fn: Callable, params, world: SimScenario, key,
@@ -139,18 +147,24 @@ def simulate(planner_fn: Callable, params, world: SimScenario, key,
     plan_slots = -(-num_steps // PLAN_EVERY)
     carry0 = _Carry(ego=ego0, history=features.log_ego_history(world, 0, scene_cfg=scene_cfg),
                     window=window, agents=agents0,
-                    plans=jnp.zeros((plan_slots, scene_cfg.future_steps, 3), jnp.float32))
+                    plans=jnp.zeros((plan_slots, scene_cfg.future_steps, 3), jnp.float32),
+                    path_cut=features.path_cut_index(world, ego0.pose()),
+                    previous_plan=jnp.zeros((scene_cfg.future_steps, 3), jnp.float32),
+                    previous_valid=jnp.bool_(False))
 
     def step(carry: _Carry, k):
         objects, objects_valid = _current_objects(world, carry, t0 + k)
-        scene = features.scene_at(world, k, carry.history, carry.window, scene_cfg=scene_cfg,
-                                  planner_cfg=planner_cfg)
         pose = carry.ego.pose()
+        path_cut = features.path_cut_index(world, pose, carry.path_cut)
+        scene = features.scene_at(world, k, carry.history, carry.window, scene_cfg=scene_cfg,
+                                  planner_cfg=planner_cfg, path_cut=path_cut)
         future = jax.lax.dynamic_slice_in_dim(expert_poses, t0 + k + 1, scene_cfg.future_steps)
         future_valid = jax.lax.dynamic_slice_in_dim(expert_valid, t0 + k + 1,
                                                     scene_cfg.future_steps)
         inputs = PlannerInput(scene=scene, expert=to_frame(future, pose),
-                              expert_valid=future_valid)
+                              expert_valid=future_valid,
+                              previous_plan=to_frame(carry.previous_plan, pose),
+                              previous_valid=carry.previous_valid)
         result = planner_fn(params, inputs, jax.random.fold_in(key, k))
         plan = from_frame(result.plan.astype(jnp.float32), pose)
         ego = tracker.track_step(carry.ego, plan_reference(plan), dt, cfg=sim_cfg)
@@ -166,11 +180,13 @@ def simulate(planner_fn: Callable, params, world: SimScenario, key,
             new_window = features.ObjectWindow(
                 states=jnp.concatenate([carry.window.states[:, 1:], now[:, None]], axis=1),
                 valid=jnp.concatenate([carry.window.valid[:, 1:], valid[:, None]], axis=1))
-        record = (bicycle.metric_row(carry.ego), objects, objects_valid, plan[0], result.valid)
+        record = (bicycle.metric_row(carry.ego), objects, objects_valid, plan[0], result.valid,
+                  path_cut)
         return _Carry(ego=ego, history=history, window=new_window, agents=new_agents,
-                      plans=plans), record
+                      plans=plans, path_cut=path_cut, previous_plan=plan,
+                      previous_valid=jnp.bool_(True)), record
 
-    last, (ego_rows, objects, objects_valid, first_pose, plan_valid) = jax.lax.scan(
+    last, (ego_rows, objects, objects_valid, first_pose, plan_valid, path_cuts) = jax.lax.scan(
         step, carry0, jnp.arange(num_steps))
     final_objects, final_valid = _current_objects(world, last, t0 + num_steps)
     ego_rows = jnp.concatenate([ego_rows, bicycle.metric_row(last.ego)[None]], axis=0)
@@ -183,9 +199,50 @@ def simulate(planner_fn: Callable, params, world: SimScenario, key,
     active = jnp.sum(last.agents.active).astype(jnp.int32) if reactive else jnp.int32(0)
     return ClosedLoopOutput(
         ego=ego_rows, expert=expert, objects=objects, objects_valid=objects_valid,
-        plan_first_pose=first_pose, plans=last.plans, plan_valid=plan_valid, metrics=results,
+        plan_first_pose=first_pose, plans=last.plans, plan_valid=plan_valid,
+        path_cut=path_cuts, metrics=results,
         score=score, fallback_steps=jnp.sum(~plan_valid).astype(jnp.int32),
         idm_agents_active=active)
+
+
+def replay_inputs(world: SimScenario, out: ClosedLoopOutput, step: int, *,
+                  scene_cfg: SceneConfig = SceneConfig(),
+                  planner_cfg: PlannerConfig = PlannerConfig()) -> PlannerInput:
+    """The PlannerInput a non-reactive simulation handed its planner at `step` (0 ..
+    num_steps - 1), rebuilt from its output: what the planner saw when it chose.
+
+    The ego history is the log's before t0 and the simulated rows after; the paths are cut
+    where the simulation cut them. previous_plan is the stored plan of the step before when
+    that step's plan is stored (PLAN_EVERY), else marked invalid.
+    """
+    world = jax.tree_util.tree_map(jnp.asarray, world)
+    rows = jnp.asarray(out.ego)
+    simulated = features.ego_history_row(*[rows[1: step + 1, c] for c in range(6)])
+    history = jnp.concatenate([features.log_ego_history(world, 0, scene_cfg=scene_cfg),
+                               simulated], axis=0)[-scene_cfg.history_steps:]
+    scene = features.scene_at(world, step, history, scene_cfg=scene_cfg,
+                              planner_cfg=planner_cfg, path_cut=jnp.asarray(out.path_cut)[step])
+    pose = rows[step, :3]
+    expert_poses, expert_valid = filled_ego_log(world, scene_cfg.future_steps, dt=scene_cfg.dt)
+    start = int(world.t0_index) + step + 1
+    stored = step >= 1 and (step - 1) % PLAN_EVERY == 0
+    previous = jnp.asarray(out.plans)[(step - 1) // PLAN_EVERY] if stored else \
+        jnp.zeros((scene_cfg.future_steps, 3), jnp.float32)
+    return PlannerInput(
+        scene=scene, expert=to_frame(expert_poses[start: start + scene_cfg.future_steps], pose),
+        expert_valid=expert_valid[start: start + scene_cfg.future_steps],
+        previous_plan=to_frame(previous, pose), previous_valid=jnp.bool_(stored))
+
+
+def departure_step(out: ClosedLoopOutput, world: SimScenario, *, threshold_m: float = 2.0
+                   ) -> int:
+    """The first step (host int) whose simulated rear axle lies more than `threshold_m` from
+    the expert route (world.route), else the step farthest from it."""
+    route = np.asarray(world.route)[np.asarray(world.route_valid)]
+    ego = np.asarray(out.ego)[:-1, :2]
+    gap = np.sqrt(((ego[:, None] - route[None]) ** 2).sum(-1)).min(axis=1)
+    off = np.flatnonzero(gap > threshold_m)
+    return int(off[0]) if len(off) else int(np.argmax(gap))
 
 
 # ------------------------------------------------------------------------------- frames
@@ -292,7 +349,8 @@ def _advance_agents(world: SimScenario, agents: ReactiveAgents, carry: _Carry, o
     log-replayed objects; red-light samples of the agents' paths are stop regions."""
     ego = carry.ego
     box = bicycle.center_box(ego, cfg=sim_cfg.vehicle)  # [x, y, yaw, length, width]
-    ego_box = jnp.concatenate([box[:3], ego.v * geometry.heading_vector(ego.yaw), box[3:]])
+    ego_box = jnp.concatenate([box[:3], ego.v * geometry.heading_vector(ego.yaw),
+                               world.ego_size.astype(box.dtype)])  # the test vehicle's box
     is_agent, _ = _agent_slots(agents, world.objects.shape[0])
     replayed = objects_valid & ~is_agent
     count = min(LOG_OBSTACLES, objects.shape[0])
@@ -325,7 +383,7 @@ def build_rollout(world: SimScenario, ego_rows, objects, objects_valid, expert, 
     return Rollout(ego=ego_rows, objects=objects, object_types=types,
                    objects_valid=objects_valid, expert=expert, speed_limit=limit,
                    speed_limit_valid=limit_valid, route=world.route, route_valid=world.route_valid,
-                   map=lane_map)
+                   map=lane_map, ego_size=world.ego_size)
 
 
 def metric_map(world: SimScenario, ego_xy, *, num_lanes: int = METRIC_LANES,
@@ -370,7 +428,9 @@ def intersection_lanes(world: SimScenario):
 def ego_speed_limits(world: SimScenario, rows, ego_rows, *, sim_cfg: SimConfig = SimConfig()):
     """(T,) m/s speed limit of the lane under the ego's box centre at each step and (T,)
     whether it is known: the nearest point of the lanes `rows` (K,) (-1 unused) within
-    ROUTE_MATCH_DISTANCE_M heading within ROUTE_MATCH_HEADING_RAD."""
+    ROUTE_MATCH_DISTANCE_M heading within ROUTE_MATCH_HEADING_RAD. An intersection lane
+    (intersection_lanes, nuPlan's lane connector) has the largest limit of its predecessor
+    and successor lanes (connector_speed_limits)."""
     offset = sim_cfg.vehicle.rear_axle_to_center
     centre = ego_rows[:, :2] + offset * geometry.heading_vector(ego_rows[:, 2])  # (T, 2)
     lanes = world.lanes[jnp.maximum(rows, 0)]  # (K, Q, 3)
@@ -382,5 +442,26 @@ def ego_speed_limits(world: SimScenario, rows, ego_rows, *, sim_cfg: SimConfig =
         turn <= sn.ROUTE_MATCH_HEADING_RAD)
     nearest = jnp.min(jnp.where(match, distance, geometry.FAR), axis=-1)  # (T, K)
     lane = jnp.maximum(rows, 0)[jnp.argmin(nearest, axis=-1)]  # (T,)
-    known = jnp.any(match, axis=(1, 2)) & world.lane_speed_limit_valid[lane]
-    return jnp.where(known, world.lane_speed_limit[lane], 0.0), known
+    limits, limits_known = connector_speed_limits(
+        world.lane_speed_limit, world.lane_speed_limit_valid, world.lane_successors,
+        intersection_lanes(world))
+    known = jnp.any(match, axis=(1, 2)) & limits_known[lane]
+    return jnp.where(known, limits[lane], 0.0), known
+
+
+def connector_speed_limits(limits, limits_known, successors, connector):
+    """Per-lane speed limits as nuPlan reads them: (L,) m/s and (L,) bool known.
+
+    limits (L,) m/s, limits_known (L,) bool, successors (L, M) int32 lane rows (-1 padding),
+    connector (L,) bool. A lane has its own limit; a connector the largest limit of its
+    predecessor and successor lanes, known only when it has some and all of theirs are known.
+    """
+    num_lanes = limits.shape[0]
+    target = jnp.where(successors >= 0, successors, num_lanes)  # padding dropped below
+    follows = jnp.zeros((num_lanes, num_lanes), bool).at[
+        jnp.arange(num_lanes)[:, None], target].set(True, mode="drop")  # [i, j]: j follows i
+    neighbours = follows | follows.T
+    largest = jnp.max(jnp.where(neighbours, limits[None, :], -jnp.inf), axis=-1)
+    all_known = jnp.any(neighbours, axis=-1) & jnp.all(~neighbours | limits_known[None, :], axis=-1)
+    return (jnp.where(connector, jnp.where(all_known, largest, 0.0), limits),
+            jnp.where(connector, all_known, limits_known))

@@ -39,6 +39,7 @@ from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import drivable_map
+from dtpp_jax.sim.sim_config import VehicleConfig
 
 EGO_LOG_COLUMNS = ("x", "y", "heading", "vx", "vy", "ax", "ay")  # rear axle; body-frame v, a
 OBJECT_COLUMNS = ("x", "y", "heading", "vx", "vy", "length", "width")  # centre; world v
@@ -50,6 +51,7 @@ ROUTE_BACK_M = 10.0  # the expert route starts this far behind the ego (reversin
 ROUTE_AHEAD_M = 50.0  # ... and runs on straight past the expert's last position
 EXTEND_MATCH_DISTANCE_M = 1.5  # a path end lies on a lane within this distance
 EXTEND_MATCH_HEADING_RAD = np.pi / 6
+MIN_EGO_BOX_M = 0.5  # a recorded ego box smaller than this in length or width is not used
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -89,7 +91,9 @@ class SimScenario:
         that exist before t0 (<= H).
       ego_log: (T, 7) f32 EGO_LOG_COLUMNS, logged ego at its rear axle; vx, vy, ax, ay in
         the body frame of each step. ego_center: (T, 3) f32 box centre x, y, heading.
-      ego_size: (2,) f32 length, width (m). ego_valid: (T,) bool.
+      ego_size: (2,) f32 length, width (m): the ego's recorded box (the closed loop simulates
+        and scores the test vehicle with it), nuPlan's car where the record has none.
+        ego_valid: (T,) bool.
       objects: (N, T, 7) f32 OBJECT_COLUMNS. objects_valid: (N, T) bool.
       object_types: (N, 3) f32 one-hot [vehicle, pedestrian, bicycle] (zero: static/padding).
       objects_static: (N,) bool cones / barriers. objects_present: (N,) bool, a real row.
@@ -260,6 +264,8 @@ def _ego_log(tracks, ego: int, rear: np.ndarray, origin: np.ndarray, steps: np.n
     log = np.concatenate([rear[idx] - origin, wrapped, body_v, body_a], axis=1)
     centre = np.concatenate([tracks.xy[ego, idx] - origin, wrapped], axis=1)
     size = tracks.size[ego, int(np.flatnonzero(tracks.valid[ego])[-1])]
+    if not np.all(size > MIN_EGO_BOX_M):  # no usable recorded box: nuPlan's car
+        size = np.array([VehicleConfig().length, VehicleConfig().width])
     return {"ego_log": np.where(valid[:, None], log, 0.0).astype(np.float32),
             "ego_center": np.where(valid[:, None], centre, 0.0).astype(np.float32),
             "ego_size": size.astype(np.float32), "ego_valid": valid}
@@ -432,8 +438,9 @@ def _world_paths(prep, tracks, ego: int, t0: int, pose: np.ndarray, origin: np.n
                  route: list[int], cfg: WorldConfig, scene_cfg: SceneConfig,
                  planner_cfg: PlannerConfig) -> paths.ReferencePaths:
     """Reference paths at t0 in the world frame, as cut_sample builds them in the ego frame
-    (same lanes, successors, route and obstacles), then extended along the lanes to
-    cfg.path_samples samples."""
+    (same lanes, successors, route and obstacles) but ranked route first (paths.py
+    `route_first`: the path along the route's lanes leads), then extended along the lanes
+    (route lanes first) to cfg.path_samples samples."""
     lanes = prep.lanes
     lines = [p - origin for p in lanes.polylines]
     nearest = (np.minimum.reduceat(np.linalg.norm(lanes.points - origin - pose[:2], axis=1),
@@ -446,7 +453,8 @@ def _world_paths(prep, tracks, ego: int, t0: int, pose: np.ndarray, origin: np.n
     long_cfg = dataclasses.replace(scene_cfg, path_samples=cfg.path_samples)
     ref = paths.build_paths_from_polylines(
         [lines[k] for k in keep], successors, route_local, pose, obstacles,
-        scene_cfg=long_cfg, planner_cfg=planner_cfg, route_lanes=route_local)
+        scene_cfg=long_cfg, planner_cfg=planner_cfg, route_lanes=route_local,
+        route_first=True)
     spacing = float(planner_cfg.path_spacing)
     out_paths, out_valid = np.zeros_like(ref.paths), np.zeros_like(ref.valid)
     for p in range(ref.paths.shape[0]):
@@ -463,13 +471,14 @@ def _world_paths(prep, tracks, ego: int, t0: int, pose: np.ndarray, origin: np.n
 
 def _extend_path(xy: np.ndarray, lines: list[np.ndarray], successors: list[list[int]],
                  route: set[int], total: int, spacing: float) -> np.ndarray:
-    """Continue a path (M, 2) along the lane under its end and that lane's successors
-    (route first, then the straightest) to `total` samples; as far as the lanes go."""
+    """Continue a path (M, 2) along the lane under its end (a route lane when one is there)
+    and that lane's successors (route first, then the straightest) to `total` samples; as far
+    as the lanes go."""
     if len(xy) >= total or len(xy) < 2:
         return xy[:total]
     end = xy[-1]
     tail = end - xy[max(len(xy) - 11, 0)]
-    found = _lane_under(end, np.arctan2(tail[1], tail[0]), lines)
+    found = _lane_under(end, np.arctan2(tail[1], tail[0]), lines, preferred=route)
     if found is None:
         return xy
     lane, segment = found
@@ -496,10 +505,17 @@ def _turn(line: np.ndarray, following: np.ndarray) -> float:
     return float(paths.wrap_angle(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))
 
 
-def _lane_under(point: np.ndarray, heading: float, lines: list[np.ndarray]
-                ) -> tuple[int, int] | None:
+def _lane_under(point: np.ndarray, heading: float, lines: list[np.ndarray], *,
+                preferred: set[int] = frozenset()) -> tuple[int, int] | None:
     """(lane, segment) of the nearest lane segment within EXTEND_MATCH_DISTANCE_M of a
-    point (2,) running within EXTEND_MATCH_HEADING_RAD of `heading`; None when none does."""
+    point (2,) running within EXTEND_MATCH_HEADING_RAD of `heading`, among the `preferred`
+    lanes when one of them qualifies (overlapping connectors: stay on the route); None when
+    none does."""
+    if preferred:
+        found = _lane_under(point, heading, [line if k in preferred else line[:0]
+                                             for k, line in enumerate(lines)])
+        if found is not None:
+            return found
     best, best_distance = None, EXTEND_MATCH_DISTANCE_M
     for k, line in enumerate(lines):
         if len(line) < 2 or np.min(np.abs(line - point).max(axis=1)) > 50.0:

@@ -360,3 +360,39 @@ def test_path_building_speed(nuplan_records):
             timings.append(time.perf_counter() - start)
     print(f"path building: median {1e3 * np.median(timings):.1f} ms per scene")
     assert np.median(timings) < 0.1
+
+
+def _route_fork():
+    """Approach lane 0 to a fork at (0, 0): a short straight connector 1 then lane 4 (off the
+    route), or the left turn 2 (radius 15 m) then lane 3 north: the route (0, 1, 2, 3) holds
+    both connectors, as when the ego's box touched both at the fork."""
+    lanes = [line((-60.0, 0.0), (0.0, 0.0)), line((0.0, 0.0), (15.0, 0.0), 20),
+             arc((0.0, 15.0), 15.0, -np.pi / 2, 0.0), line((15.0, 15.0), (15.0, 160.0), 100),
+             line((15.0, 0.0), (160.0, 0.0), 100)]
+    successors = [[1, 2], [4], [3], [], []]
+    return lanes, successors, [0, 1, 2, 3]
+
+
+def test_route_first_ranks_the_path_along_the_route_lanes_first():
+    lanes, successors, route = _route_fork()
+    ego = (-10.0, 0.0, 0.0)
+    plain = build(lanes, successors, route, ego=ego, route_lanes=route)
+    ranked = build(lanes, successors, route, ego=ego, route_lanes=route, route_first=True)
+    assert_well_formed(ranked)
+    end = lambda ref, p: ref.paths[p, ref.valid[p]][-1, :2]  # noqa: E731
+    # On curvature alone the straight way wins; route first, the turn the route takes leads.
+    assert abs(end(plain, 0)[1]) < 1.0 and end(ranked, 0)[1] > 50.0
+    # The straight path stays as an alternative, at most the full off-route weight dearer.
+    assert abs(end(ranked, 1)[1]) < 1.0
+    assert 0.0 < ranked.cost[1] - plain.cost[0] <= P.OFF_ROUTE_WEIGHT + 1e-4
+    # Without route lanes the option changes nothing.
+    np.testing.assert_array_equal(build(lanes, successors, None, ego=ego, route_first=True).paths,
+                                  build(lanes, successors, None, ego=ego).paths)
+
+
+def test_off_route_metres_count_from_the_first_lane_off_the_route():
+    lengths = np.array([50.0, 30.0, 40.0, 200.0])
+    assert P._off_route_m([0, 1, 2], 20.0, lengths, {0, 1, 2}) == 0.0
+    assert P._off_route_m([0, 1, 2], 20.0, lengths, {0, 1}) == pytest.approx(40.0)  # 50 .. 90
+    assert P._off_route_m([0, 3], 20.0, lengths, {0}) == pytest.approx(P.MAX_PATH_LENGTH_M - 20)
+    assert P._off_route_m([0], 20.0, lengths, set()) == pytest.approx(20.0)

@@ -258,3 +258,37 @@ def test_resample_run_matches_host_resampling():
     xy, heading = F._resample_run(jnp.asarray(points, jnp.float32), 7, 31, 50)
     np.testing.assert_allclose(np.asarray(xy), want_xy, atol=1e-4)
     np.testing.assert_allclose(np.asarray(heading), want_heading, atol=1e-5)
+
+
+def _looping_path():
+    """(1, S, 4) world path east along y = 0 to x = 60, a left loop back west along y = 16,
+    then down and east again along y = 0.4 (a path that runs past itself), and its mask."""
+    def arc(cx, cy, r, a0, a1):
+        a = np.linspace(a0, a1, 200)
+        return np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], -1)
+
+    pieces = [np.linspace((0.0, 0.0), (60.0, 0.0), 100), arc(60.0, 8.0, 8.0, -np.pi / 2, np.pi / 2),
+              np.linspace((60.0, 16.0), (-10.0, 16.0), 100),
+              arc(-10.0, 8.2, 7.8, np.pi / 2, 1.5 * np.pi),
+              np.linspace((-10.0, 0.4), (100.0, 0.4), 100)]
+    xy = sn.paths.resample_polyline(np.concatenate(pieces), 0.1)
+    yaw, kappa = sn.paths.heading_and_curvature(xy, 0.1)
+    paths = np.zeros((1, 4000, 4), np.float32)
+    paths[0, :len(xy)] = np.concatenate([xy, yaw[:, None], kappa[:, None]], -1)
+    return paths, np.arange(4000)[None] < len(xy)
+
+
+def test_path_cut_stays_on_the_pass_the_ego_follows():
+    paths, valid = _looping_path()
+    world = W.SimScenario(**{name: None for name in W.SimScenario.__dataclass_fields__}).replace(
+        paths=jnp.asarray(paths), paths_valid=jnp.asarray(valid))
+    pose = jnp.array([20.0, 0.35, 0.0])  # on the first pass, nearer to the last one
+    anywhere = int(F.path_cut_index(world, pose)[0])
+    assert paths[0, anywhere, 0] == pytest.approx(20.0, abs=0.1)
+    assert abs(paths[0, anywhere, 1] - 0.4) < 1e-3 and anywhere > 1000  # jumps to the last pass
+    previous = jnp.array([190], jnp.int32)  # the last cut, at x = 19 on the first pass
+    windowed = int(F.path_cut_index(world, pose, previous)[0])
+    assert windowed == 200 and abs(paths[0, windowed, 1]) < 1e-3
+    # The window bounds the search both ways, so an ego left behind keeps its cut in reach.
+    back = int(F.path_cut_index(world, jnp.array([0.0, 0.0, 0.0]), previous)[0])
+    assert back == 190 - F.CUT_BACK_SAMPLES

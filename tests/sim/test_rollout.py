@@ -7,6 +7,7 @@ lane 0 with a logged speed profile; other vehicles move at constant speed along 
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -246,3 +247,44 @@ def test_closed_loop_report_on_shared_scenes(tmp_path):
     for scene in report["planners"]["log_replay"]["per_test"]:
         assert scene["max_deviation_from_log_m"] < 1.5
     assert (tmp_path / "closed_loop.json").exists() and (tmp_path / "rollouts.png").exists()
+
+
+def _simulate_with(planner_fn, world, steps=STEPS):
+    return jax.jit(lambda w: rollout.simulate(planner_fn, None, w, jax.random.PRNGKey(0),
+                                              num_steps=steps, reactive=False,
+                                              scene_cfg=CFG.scene,
+                                              planner_cfg=CFG.planner))(world)
+
+
+def test_a_planner_without_any_plan_brakes_to_a_stop_on_its_lane():
+    from dtpp_jax.eval import planners
+
+    def broken(params, inputs, key):  # never a usable plan (NaN): the safe plan takes over
+        nan = jnp.full((80, 3), jnp.nan)
+        return planners._guarded(nan, jnp.bool_(False), jnp.bool_(False), inputs.scene, cfg=CFG)
+
+    world = make_world(road_scenario(lambda t: np.full_like(t, 8.0)))
+    out = jax.tree_util.tree_map(np.asarray, _simulate_with(broken, world))
+    assert int(out.fallback_steps) == STEPS and np.all(np.isfinite(out.ego))
+    speed = out.ego[:, 3]
+    # 8 m/s at 2 m/s^2 (through the tracker's lag): stopped before 5 s, never reversing.
+    assert speed[0] == pytest.approx(8.0, abs=0.1) and speed[-1] < 0.3
+    assert np.all(np.diff(speed) < 0.05) and np.all(speed > -0.05)
+    np.testing.assert_allclose(out.ego[:, 1], out.ego[0, 1], atol=0.05)  # along its lane
+    np.testing.assert_allclose(out.ego[:, 2], 0.0, atol=0.01)
+    # 16 m of braking, plus up to 0.5 s at 8 m/s before the tracker's lags let it bite.
+    assert 16.0 <= out.ego[-1, 0] - out.ego[0, 0] <= 16.0 + 8.0 * 0.5
+
+
+def test_replayed_inputs_reproduce_the_planners_stored_plans():
+    idm = make_planner("idm", cfg=CFG)
+    world = make_world(road_scenario(lambda t: 10.0 + 2.0 * np.sin(0.5 * t), others=[(40.0, 6.0)]))
+    out = jax.tree_util.tree_map(np.asarray, _simulate_with(idm, world))
+    for step in (0, 20, 40):
+        inputs = rollout.replay_inputs(world, out, step, scene_cfg=CFG.scene,
+                                       planner_cfg=CFG.planner)
+        plan = idm(None, inputs, jax.random.PRNGKey(step)).plan
+        np.testing.assert_allclose(rollout.from_frame(plan, out.ego[step, :3]),
+                                   out.plans[step // rollout.PLAN_EVERY], atol=2e-3)
+    assert rollout.departure_step(out, world) == int(np.argmax(np.sqrt(((
+        out.ego[:-1, None, :2] - world.route[None, world.route_valid]) ** 2).sum(-1)).min(1)))

@@ -64,6 +64,8 @@ class Rollout:
       speed_limit: (T,) f32 m/s at the ego's position; speed_limit_valid: (T,) bool.
       route: (R, 2) f32 centreline of the expert's route; route_valid: (R,) bool prefix.
       map: MetricMap.
+      ego_size: (2,) f32 length, width (m) of the ego box, or None for SimConfig.vehicle's
+        (the closed loop passes the test vehicle's recorded box: any vehicle can be the ego).
     """
 
     ego: Any
@@ -76,6 +78,7 @@ class Rollout:
     route: Any
     route_valid: Any
     map: MetricMap
+    ego_size: Any = None
 
     def validate(self, *, source: str = "rollout") -> "Rollout":
         """Check shapes, dtypes and finiteness (host side); return self. Raises ValueError."""

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from dtpp_jax.sim import bicycle, geometry
 from dtpp_jax.sim.metrics import map_queries
@@ -12,8 +13,13 @@ OBJECT_BOX_COLUMNS = (0, 1, 2, 5, 6)  # x, y, yaw, length, width of OBJECT_COLUM
 
 
 def ego_boxes(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
-    """Centred ego boxes (T, 5) [x, y, yaw, length, width]."""
-    return bicycle.rear_axle_to_center_box(rollout.ego[:, :3], cfg=cfg.vehicle)
+    """Centred ego boxes (T, 5) [x, y, yaw, length, width]: rollout.ego_size where given,
+    else cfg.vehicle's."""
+    boxes = bicycle.rear_axle_to_center_box(rollout.ego[:, :3], cfg=cfg.vehicle)
+    if rollout.ego_size is None:
+        return boxes
+    size = jnp.broadcast_to(jnp.asarray(rollout.ego_size, boxes.dtype), boxes[:, 3:].shape)
+    return jnp.concatenate([boxes[:, :3], size], axis=-1)
 
 
 def ego_corners(rollout: Rollout, *, cfg: SimConfig = SimConfig()):
