@@ -14,7 +14,7 @@ never uses (train.make_data refuses them), balanced over the five network kinds 
 is kind i mod 5). Real: every recording whose id hashes into the test part of
 dtpp_jax.data.shards.split_of with REAL_TEST_FRACTION (the same split make_data applies, so
 its train split never holds a test recording), and in it every eligible recorded vehicle as
-the ego (train.closed_loop --ego vehicles, at most --max-egos per scenario). The list records
+the ego (train.closed_loop --ego vehicles, at most --max-egos = 16 per scenario). The list records
 each test (input relative to --data, ego, t0, steps, scenario type and tags), so a benchmark
 run evaluates exactly the listed tests.
 """
@@ -52,7 +52,7 @@ def build_sumo(split: str, out: str, *, num_scenarios: int | None = None,
                               workers=workers)
 
 
-def build_real_list(data_dir: str, out: str, *, split: str = "test", max_egos: int = 8,
+def build_real_list(data_dir: str, out: str, *, split: str = "test", max_egos: int = 16,
                     num_steps: int = 150) -> dict:
     """Select and write the real ego-tests of `split` under data_dir; returns the list."""
     from train import closed_loop, make_data
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True, help="folder (SUMO) or list file (real)")
     parser.add_argument("--data", help="real: the folder of recorded scenarios")
     parser.add_argument("--num-scenarios", type=int, help="SUMO: override the split's size")
-    parser.add_argument("--max-egos", type=int, default=8)
+    parser.add_argument("--max-egos", type=int, default=16, help="real: tests per scenario")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     if args.split in SUMO_SPLITS:
