@@ -6,7 +6,7 @@ import pytest
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_default_matmul_precision", "highest")
 
-from shared_data import GOLDEN, NUPLAN_DIR, SCENARIONET_DIR, require  # noqa: F401
+from shared_data import GOLDEN, NUPLAN_DIR, SCENARIONET_DIR, require  # noqa: F401, E402
 
 
 @pytest.fixture

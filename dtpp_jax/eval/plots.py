@@ -114,7 +114,9 @@ def save_rollout_figure(path: str | Path, rollouts: list[dict], *, columns: int 
         ax.plot(ego[:, 0], ego[:, 1], color="tab:red", lw=2.0, label="ego (simulated)")
         ax.scatter(ego[:1, 0], ego[:1, 1], color="tab:red", zorder=5)
         centre = ego[len(ego) // 2, :2]
-        reach = max(float(np.ptp(ego[:, :2], axis=0).max()), float(np.ptp(expert[:, :2], axis=0).max())) / 2 + 20
+        spread = max(float(np.ptp(ego[:, :2], axis=0).max()),
+                     float(np.ptp(expert[:, :2], axis=0).max()))
+        reach = spread / 2 + 20
         ax.set_xlim(centre[0] - reach, centre[0] + reach)
         ax.set_ylim(centre[1] - reach, centre[1] + reach)
         ax.set_aspect("equal")

@@ -3,8 +3,8 @@
 A scenario is fully determined by (seed, index): the network kind is kinds[index % len(kinds)],
 and one numpy SeedSequence([seed, index, attempt]) draws the network knobs, the demand and
 SUMO's own --seed. An attempt is re-drawn (attempt + 1) when its recording has a collision or
-a teleport, two vehicle boxes overlap, or no car spans the whole recording. No wall-clock time or temporary path enters
-a file, so the same seed gives the same bytes.
+a teleport, two vehicle boxes overlap, or no car spans the whole recording. No wall-clock time
+or temporary path enters a file, so the same seed gives the same bytes.
 """
 from __future__ import annotations
 

@@ -175,7 +175,8 @@ def describe() -> dict:
 
 
 __all__ = ["BF16_MIN_SPEEDUP", "COMPUTE_DTYPES", "CpuInfo", "FLAGS_OF_INTEREST",
-           "KERNELS_ENV", "TUNED_KERNELS_WIN", "kernels_override", "auto_compute_dtype_decision", "bf16_matmul_speedup",
+           "KERNELS_ENV", "TUNED_KERNELS_WIN", "kernels_override", "auto_compute_dtype_decision",
+           "bf16_matmul_speedup",
            "compute_dtype_decision", "cpu_info", "describe", "parse_cpuinfo",
            "resolve_compute_dtype", "resolve_config", "resolve_kernels",
            "resolve_model_config"]
