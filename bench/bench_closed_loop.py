@@ -22,7 +22,7 @@ from pathlib import Path
 
 import configs
 from bench.common import emit, machine
-from train import closed_loop
+from train import cli_common, closed_loop
 from train.allocator import use_tcmalloc
 from train.xla_options import EVALUATION_PRESET, add_xla_argument
 
@@ -71,7 +71,7 @@ def main(argv=None) -> None:
     planners = args.planners.split(",")
     batches = [int(b) for b in args.batches.split(",")]
     worlds, distinct = full_length_worlds(args.data, cfg, args.steps, args.scenes)
-    params, origin = closed_loop.planner_params(cfg, args.checkpoint, planners)
+    params, origin = cli_common.planner_params(cfg, args.checkpoint, planners)
     result = {"machine": machine(), "data": args.data, "distinct_scenes": distinct,
               "scenes": args.scenes, "steps": args.steps, "reactive": args.reactive,
               "xla": args.xla, "params": origin, "planners": {}}

@@ -43,12 +43,11 @@ from dtpp_jax.sim import agent_paths, rollout, world as world_lib
 from dtpp_jax.sim.metrics import METRICS
 from dtpp_jax.sim.sim_config import SimConfig
 from train.allocator import use_tcmalloc
+from train.cli_common import EGO_MODES, add_ego_arguments, planner_params
 from train.xla_options import (EVALUATION_PRESET, add_xla_argument, compiler_options,
                                set_cpu_devices)
 
-NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
 FIGURE_TESTS = 3  # worst tests plotted per planner
-EGO_MODES = ("sdc", "vehicles")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,20 +272,6 @@ def aggregate(records: list[dict], *, reactive: bool) -> dict:
     return out
 
 
-def planner_params(cfg: Config, checkpoint_dir: str | None, planners) -> tuple[object, str]:
-    """(params, origin) for the DTPP planners: the checkpoint, else untrained init."""
-    if not any(p in NEEDS_PARAMS for p in planners):
-        return None, "none"
-    if checkpoint_dir:
-        from train.evaluate import load_params
-
-        params, _ = load_params(checkpoint_dir, cfg)
-        return params, f"checkpoint {checkpoint_dir}"
-    from dtpp_jax import model
-
-    return model.init_params(jax.random.PRNGKey(cfg.seed), cfg), "UNTRAINED (model.init_params)"
-
-
 def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out_dir: Path, *,
                        planners=("log_replay", "constant_velocity"), reactive: bool = False,
                        batch_size: int = 8, max_scenes: int = 0, num_steps: int = 150,
@@ -411,17 +396,6 @@ def _fmt(value) -> str:
     if value is None:
         return "-"
     return f"{value:.3f}" if isinstance(value, float) else str(value)
-
-
-def add_ego_arguments(parser: argparse.ArgumentParser) -> None:
-    """--ego and --max-egos (shared by train.closed_loop and train.evaluate)."""
-    parser.add_argument("--ego", default="sdc", choices=EGO_MODES,
-                        help="the recorded SDC only, or every eligible recorded vehicle")
-    parser.add_argument("--max-egos", type=int, default=8,
-                        help="with --ego vehicles: at most this many ego-tests per scenario "
-                             "(0 = all)")
-    parser.add_argument("--tests", help="a benchmark list (python -m train.benchmark): run "
-                                        "exactly its ego-tests, inputs relative to --data")
 
 
 def main(argv=None) -> None:

@@ -21,30 +21,14 @@ from tqdm import tqdm
 
 import configs
 from dtpp_jax import model
-from dtpp_jax.config import Config, from_dict
+from dtpp_jax.config import Config
 from dtpp_jax.data import shards
 from dtpp_jax.eval import open_loop_eval
 from dtpp_jax.eval.planners import PLANNERS, make_planner
-from dtpp_jax.training.optim import make_optimizer
-from train import checkpoint
-from train.train import abstract_state
 from train.allocator import use_tcmalloc
+from train.cli_common import NEEDS_PARAMS, add_ego_arguments, load_params
+from train.closed_loop import closed_loop_report
 from train.xla_options import EVALUATION_PRESET, add_xla_argument, compiler_options
-
-NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")
-
-
-def load_params(checkpoint_dir: str, cfg: Config | None = None):
-    """(params, cfg) from a training workdir or its checkpoints/ folder (latest step)."""
-    folder = Path(checkpoint_dir)
-    if (folder / "checkpoints").is_dir():
-        folder = folder / "checkpoints"
-    record = checkpoint.read_record(folder)
-    cfg = cfg or from_dict(record["config"])
-    optimizer = make_optimizer(cfg.optim, 1)
-    state, _ = checkpoint.restore(checkpoint.manager(folder), abstract_state(cfg, optimizer))
-    return state["params"], cfg
-
 
 def open_loop_metrics(planner: str, cfg: Config, params, dataset, *, batch_size: int,
                       max_batches: int = 0, xla: str = EVALUATION_PRESET) -> dict:
@@ -159,8 +143,6 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--batch", type=int, default=16)
     add_xla_argument(parser, "the planners")
-    from train.closed_loop import add_ego_arguments
-
     add_ego_arguments(parser)
     args = parser.parse_args(argv)
     cfg = configs.load(args.config)
@@ -169,8 +151,6 @@ def main(argv=None) -> None:
         open_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
                          split=args.split, batch_size=args.batch, xla=args.xla)
     else:
-        from train.closed_loop import closed_loop_report
-
         closed_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,
                            reactive=args.mode == "closed_loop_reactive",
                            batch_size=args.batch, ego=args.ego, max_egos=args.max_egos,

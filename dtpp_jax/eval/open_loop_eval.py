@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from dtpp_jax.eval import open_loop
-from dtpp_jax.eval.planners import PlannerInput
+from dtpp_jax.planner.interface import PlannerInput
 from dtpp_jax.scene import Sample
 
 

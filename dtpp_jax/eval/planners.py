@@ -1,4 +1,5 @@
-"""Every planner behind one signature: (params, PlannerInput, key) -> PlannerResult.
+"""Every planner behind one signature (planner.interface): (params, PlannerInput, key) ->
+PlannerResult.
 
     planner = make_planner("pdm_closed", cfg=cfg)
     result = jax.jit(jax.vmap(planner, in_axes=(None, 0, 0)))(params, inputs, keys)
@@ -21,44 +22,16 @@ previous_plan) for the switching term (cfg.planner.switching_weight).
 """
 from __future__ import annotations
 
-from typing import Any, Callable
-
 import jax
 import jax.numpy as jnp
-from flax import struct
 
 from dtpp_jax import model
 from dtpp_jax.config import Config, ModelConfig
 from dtpp_jax.eval import baselines
 from dtpp_jax.planner.fallback import stopping_plan
+from dtpp_jax.planner.interface import PlannerFn, PlannerInput, PlannerResult
 from dtpp_jax.planner.plan import plan as dtpp_plan
 from dtpp_jax.scene import Scene
-
-
-@struct.dataclass
-class PlannerInput:
-    """One scene to plan. scene: Scene in the ego frame at t = 0 (rear axle origin, heading 0);
-    expert: (80, 3) logged ego future x, y, heading (ego frame; used by log replay only);
-    expert_valid: (80,) bool; previous_plan: (80, 3) the last step's plan in this ego frame
-    (closed loop; None open loop); previous_valid: () bool, None with it."""
-
-    scene: Scene
-    expert: Any
-    expert_valid: Any
-    previous_plan: Any = None
-    previous_valid: Any = None
-
-
-@struct.dataclass
-class PlannerResult:
-    """plan: (80, 3) x, y, heading at t = 0.1 .. 8.0 s (rear axle, ego frame, m / rad);
-    valid: () bool, the planner produced a real plan (False: a fallback was used)."""
-
-    plan: Any
-    valid: Any
-
-
-PlannerFn = Callable[[Any, PlannerInput, jax.Array], PlannerResult]
 
 PLANNERS: tuple[str, ...] = ("dtpp", "dtpp_no_prune", "tpp", "constant_velocity", "idm",
                              "pdm_closed", "log_replay")

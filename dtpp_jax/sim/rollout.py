@@ -45,7 +45,7 @@ from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import scenarionet as sn
-from dtpp_jax.eval.planners import PlannerInput
+from dtpp_jax.planner.interface import PlannerInput
 from dtpp_jax.sim import bicycle, drivable_map, features, geometry, idm, scores, tracker
 from dtpp_jax.sim.agent_paths import ReactiveAgents
 from dtpp_jax.sim.metrics import STATIC, MetricMap, Rollout
@@ -114,7 +114,7 @@ def simulate(planner_fn: Callable, params, world: SimScenario, key,
     """Simulate one (unbatched) scene for `num_steps` steps of 0.1 s (module docstring).
 
     Args:
-      planner_fn: eval.planners PlannerFn (params, PlannerInput, key) -> PlannerResult.
+      planner_fn: planner.interface PlannerFn (params, PlannerInput, key) -> PlannerResult.
       params: the planner's parameters (any pytree; None for baselines).
       world: SimScenario with at least num_steps logged steps after t0 (T_world >= H + 1 +
         num_steps); world.t0_index must equal scene_cfg.history_steps (as the builder makes).

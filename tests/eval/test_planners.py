@@ -17,6 +17,7 @@ from dtpp_jax import model
 from dtpp_jax import scene as scene_lib
 from dtpp_jax.data.synthetic import synthetic_batch, synthetic_sample
 from dtpp_jax.eval import planners
+from dtpp_jax.planner.interface import PlannerInput
 from dtpp_jax.planner.plan import plan as dtpp_plan
 
 CFG = configs.load("tiny")
@@ -55,7 +56,7 @@ def _batched(name):
 
 def _inputs(seed):
     batch = scene_lib.stack(synthetic_batch(seed, 2))
-    return planners.PlannerInput(scene=batch.scene, expert=batch.truth.ego_future,
+    return PlannerInput(scene=batch.scene, expert=batch.truth.ego_future,
                                  expert_valid=batch.truth.ego_future_valid)
 
 
@@ -95,7 +96,7 @@ def test_planners_on_real_nuplan_scenes(params, nuplan_files):
     if len(samples) < 2:
         pytest.skip(f"need 2 nuPlan feature files in {NUPLAN_DIR}, found {len(samples)}")
     batch = scene_lib.stack(samples)
-    inputs = planners.PlannerInput(scene=batch.scene, expert=batch.truth.ego_future,
+    inputs = PlannerInput(scene=batch.scene, expert=batch.truth.ego_future,
                                    expert_valid=batch.truth.ego_future_valid)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     for name in ("dtpp", "idm", "pdm_closed"):  # compiled already for synthetic batches
@@ -115,7 +116,7 @@ def test_unknown_planner_name_lists_the_known_ones():
 
 def test_constant_velocity_is_exact_on_a_hand_made_scene():
     scene = _road_scene(speed=5.0, ego_velocity=(3.0, 4.0))  # |v| = 5 m/s
-    inputs = planners.PlannerInput(scene=scene, expert=np.zeros((80, 3), np.float32),
+    inputs = PlannerInput(scene=scene, expert=np.zeros((80, 3), np.float32),
                                    expert_valid=np.zeros(80, bool))
     result = jax.jit(planners.make_planner("constant_velocity", cfg=CFG))(None, inputs, None)
     t = np.arange(1, 81) * 0.1
@@ -128,7 +129,7 @@ def test_log_replay_returns_the_expert_and_its_validity():
     sample = synthetic_sample(np.random.default_rng(4))
     replay = jax.jit(planners.make_planner("log_replay", cfg=CFG))
     expert_valid = np.ones(80, bool)
-    inputs = planners.PlannerInput(scene=sample.scene, expert=sample.truth.ego_future,
+    inputs = PlannerInput(scene=sample.scene, expert=sample.truth.ego_future,
                                    expert_valid=expert_valid)
     result = replay(None, inputs, None)
     np.testing.assert_array_equal(result.plan, sample.truth.ego_future)

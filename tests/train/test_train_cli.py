@@ -7,7 +7,7 @@ import pytest
 
 from train import train as train_cli
 from train.checkpoint import CheckpointMismatchError
-from train.evaluate import load_params
+from train.cli_common import load_params
 
 COMMON = ("--config", "tiny", "--set", "optim.batch_size=4", "--checkpoint-every", "2",
           "--eval-every", "3", "--log-every", "1")
