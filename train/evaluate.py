@@ -54,7 +54,8 @@ def open_loop_metrics(planner: str, cfg: Config, params, dataset, *, batch_size:
     used = len(arrays["plan"])
     truth = shards.take(dataset, order[:used]).truth
     scene_ids = dataset.scene_ids[:used]
-    scores = open_loop_eval.scene_scores(arrays["plan"], np.asarray(truth.ego_future),
+    score_fn = jax.jit(open_loop_eval.scene_score, compiler_options=compiler_options(xla))
+    scores = open_loop_eval.scene_scores(score_fn, arrays["plan"], np.asarray(truth.ego_future),
                                          np.asarray(truth.ego_future_valid), scene_ids)
     summary = {"planner": planner, "samples": used, "scenes": len(scores),
                "open_loop_score": float(np.mean(list(scores.values()))) if scores else 0.0,

@@ -42,22 +42,30 @@ def sample_metrics(planner_fn, params, batch: Sample, key: jax.Array) -> dict:
     return out
 
 
-def scene_scores(plans: np.ndarray, experts: np.ndarray, expert_valid: np.ndarray,
-                 scene_ids: np.ndarray, *,
-                 cfg: open_loop.OpenLoopConfig = open_loop.OpenLoopConfig()) -> dict[str, float]:
+def scene_score(plans, experts, expert_valid, frame_valid, *,
+                cfg: open_loop.OpenLoopConfig = open_loop.OpenLoopConfig()) -> jax.Array:
+    """() f32 nuPlan open-loop score of one scene's frames; jit this function.
+
+    plans, experts: (F, 80, 3) m / rad; expert_valid: (F, 80) bool; frame_valid: (F,) bool.
+    """
+    return open_loop.open_loop_score(plans, experts, expert_valid, frame_valid, cfg=cfg).score
+
+
+def scene_scores(score_fn, plans: np.ndarray, experts: np.ndarray, expert_valid: np.ndarray,
+                 scene_ids: np.ndarray) -> dict[str, float]:
     """nuPlan open-loop score per scene (each sample of a scene is one planning frame).
 
-    plans, experts: (N, 80, 3); expert_valid: (N, 80); scene_ids: (N,) strings.
-    Frames are padded to a fixed count per call of open_loop.open_loop_score (one compile).
+    score_fn: the jitted scene_score (or any fn of the same signature); plans, experts:
+    (N, 80, 3); expert_valid: (N, 80); scene_ids: (N,) strings. Frames are padded to one
+    fixed count (a multiple of 16) for every scene, so score_fn compiles once.
     """
     groups = {str(s): np.flatnonzero(scene_ids == s) for s in np.unique(scene_ids)}
     frames = max(len(rows) for rows in groups.values())
     frames = int(16 * np.ceil(frames / 16))
-    score = jax.jit(lambda p, e, v, f: open_loop.open_loop_score(p, e, v, f, cfg=cfg).score)
     out = {}
     for scene, rows in groups.items():
         pad = frames - len(rows)
         take = lambda x: np.concatenate([x[rows], np.zeros((pad,) + x.shape[1:], x.dtype)])  # noqa: E731
         frame_valid = np.arange(frames) < len(rows)
-        out[scene] = float(score(take(plans), take(experts), take(expert_valid), frame_valid))
+        out[scene] = float(score_fn(take(plans), take(experts), take(expert_valid), frame_valid))
     return out
