@@ -44,8 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dtpp_jax.data import boundaries, paths
+from dtpp_jax.data import boundaries
 from dtpp_jax.data.scenarionet import REAR_AXLE_OFFSET_M, ScenarioFormatError, normalise_scenario
+from dtpp_jax.geometry import wrap_angle
 
 EGO_SIZE = (4.877, 2.0)  # m, the scenario-mining EGO_VEHICLE cuboid's length, width
 NOMINAL_SIZES = {"VEHICLE": (4.7, 2.0), "PEDESTRIAN": (0.7, 0.7), "CYCLIST": (2.0, 0.7),
@@ -263,7 +264,7 @@ def _track(kind: str, original: str, track_id: str, xy, heading, velocity, size,
     steps = len(valid)
     state = {"position": np.concatenate([np.where(valid[:, None], xy, 0.0),
                                          np.zeros((steps, 1))], axis=1),
-             "heading": np.where(valid, paths.wrap_angle(heading), 0.0),
+             "heading": np.where(valid, wrap_angle(heading), 0.0),
              "velocity": np.where(valid[:, None], velocity, 0.0), "valid": valid,
              "length": np.where(valid, size[0], 0.0), "width": np.where(valid, size[1], 0.0),
              "height": np.zeros(steps)}

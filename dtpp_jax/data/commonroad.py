@@ -56,9 +56,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dtpp_jax.data import boundaries, paths
+from dtpp_jax.data import boundaries
 from dtpp_jax.data.commonroad_xml import CommonRoadFormatError, Document, parse
 from dtpp_jax.data.scenarionet import DRIVABLE_LANE_TYPES, normalise_scenario
+from dtpp_jax.geometry import wrap_angle
 
 GRID_DT = 0.1  # s
 MAX_SPEED_SIGNS = ("274", "R2-1")  # max-speed sign ids (DEU/CHN/ZAM, USA); value in m/s
@@ -236,7 +237,7 @@ def resample_states(times: np.ndarray, xy: np.ndarray, heading: np.ndarray,
     unwrapped = np.unwrap(heading)
     angle = unwrapped[k] + s[:, 0] * (unwrapped[k + 1] - unwrapped[k])
     out_xy[inside], out_v[inside] = position[inside], rate[inside]
-    out_h[inside], valid[inside] = paths.wrap_angle(angle[inside]), True
+    out_h[inside], valid[inside] = wrap_angle(angle[inside]), True
     return out_xy, out_h, out_v, valid
 
 

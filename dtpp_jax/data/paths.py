@@ -42,6 +42,7 @@ import numpy as np
 from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
+from dtpp_jax.geometry import wrap_angle
 
 MAX_PATH_LENGTH_M = 120.0
 MIN_PATH_LENGTH_M = 60.0
@@ -84,11 +85,6 @@ class ReferencePaths:
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap radians (any shape) to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(angle), 2.0 * np.pi)
 
 
 def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:

@@ -53,6 +53,7 @@ import numpy as np
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import connectivity, paths, safe_pickle
 from dtpp_jax.data.nuplan import DataFormatError
+from dtpp_jax.geometry import vectors_to_frame, wrap_angle
 from dtpp_jax.scene import GroundTruth, Sample, Scene
 
 REAR_AXLE_OFFSET_M = 1.461  # nuPlan vehicle: rear axle to box centre
@@ -354,7 +355,7 @@ def _observed_rate(value: np.ndarray, valid: np.ndarray, dt: float,
     observed, else forward, else 0."""
     diff = value[:, 1:] - value[:, :-1]
     if angular:
-        diff = paths.wrap_angle(diff)
+        diff = wrap_angle(diff)
     pair = valid[:, 1:] & valid[:, :-1]
     pair = pair.reshape(pair.shape + (1,) * (value.ndim - 2))
     rate = np.where(pair, diff / dt, 0.0)
@@ -534,20 +535,13 @@ class _Frame:
     yaw: float
 
     def points(self, xy: np.ndarray) -> np.ndarray:
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        d = np.asarray(xy) - self.origin
-        return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+        return vectors_to_frame(np.asarray(xy) - self.origin, self.yaw)
 
     def vectors(self, v: np.ndarray) -> np.ndarray:
-        return _rotate(v, -self.yaw)
+        return vectors_to_frame(np.asarray(v), self.yaw)
 
     def headings(self, heading: np.ndarray) -> np.ndarray:
-        return paths.wrap_angle(np.asarray(heading) - self.yaw)
-
-
-def _rotate(v: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+        return wrap_angle(np.asarray(heading) - self.yaw)
 
 
 def cut_sample(prep: PreparedScenario, window: Window, *, scene_cfg: SceneConfig = SceneConfig(),
@@ -614,8 +608,8 @@ def _ego_history(tracks: _Tracks, ego: int, rear: np.ndarray, hist: np.ndarray,
     """(H, 7): x, y, heading in the ego frame; vx, vy, ax, ay in the body frame of each step."""
     _, idx = _fill_index(hist, tracks.valid[ego])
     heading = tracks.heading[ego, idx]
-    body_v = _rotate(tracks.velocity[ego, idx], -heading)
-    body_a = _rotate(tracks.accel[ego, idx], -heading)
+    body_v = vectors_to_frame(tracks.velocity[ego, idx], heading)
+    body_a = vectors_to_frame(tracks.accel[ego, idx], heading)
     return np.concatenate([frame.points(rear[idx]), frame.headings(heading)[:, None],
                            body_v, body_a], axis=1).astype(np.float32)
 
@@ -744,7 +738,7 @@ def _resample(xy: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
     points = np.stack([np.interp(targets, along, xy[:, 0]),
                        np.interp(targets, along, xy[:, 1])], axis=-1)
     under = np.clip(np.searchsorted(along, targets, side="right") - 1, 0, len(seg) - 1)
-    return points, paths.wrap_angle(np.arctan2(seg[under, 1], seg[under, 0]))
+    return points, wrap_angle(np.arctan2(seg[under, 1], seg[under, 0]))
 
 
 def _crosswalk_features(polygons: list[np.ndarray], frame: _Frame, cfg: SceneConfig
@@ -783,7 +777,7 @@ def _route_lanes(lanes: _Lanes, tracks: _Tracks, ego: int, t0: int, fut: np.ndar
     if len(near) == 0:
         return []
     gap = np.linalg.norm(xy[:, None, :] - lanes.points[near][None], axis=-1)  # (K, M)
-    turn = np.abs(paths.wrap_angle(lanes.point_heading[near][None] - heading[:, None]))
+    turn = np.abs(wrap_angle(lanes.point_heading[near][None] - heading[:, None]))
     gap = np.where((gap <= ROUTE_MATCH_DISTANCE_M) & (turn <= ROUTE_MATCH_HEADING_RAD), gap,
                    np.inf)
     best = np.argmin(gap, axis=1)

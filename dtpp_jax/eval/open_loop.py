@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from dtpp_jax.masked import masked_mean
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class OpenLoopConfig:
@@ -61,8 +63,7 @@ class OpenLoopResult:
 
 
 def _masked_mean(values, mask):
-    count = jnp.sum(mask)
-    return MaskedMean(value=jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(count, 1), count=count)
+    return MaskedMean(value=masked_mean(values, mask), count=jnp.sum(mask))
 
 
 def pooled(summary: MaskedMean):

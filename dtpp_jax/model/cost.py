@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from dtpp_jax.config import ModelConfig
+from dtpp_jax.geometry import wrap_angle_atan2
 from dtpp_jax.model.kernels import Numerics, numerics_for
 from dtpp_jax.model.layers import MLP, PartsLinear, add_last, torch_uniform
 
@@ -52,7 +53,7 @@ def interaction_motion(ego_tree, predictions, *, dt: float = 0.1):
     """
     ego = ego_tree[:, None]  # (M, 1, T, 6)
     relative_yaw = predictions[..., 2] - ego[..., 2]
-    relative_yaw = jnp.arctan2(jnp.sin(relative_yaw), jnp.cos(relative_yaw))
+    relative_yaw = wrap_angle_atan2(relative_yaw)
     cos_r, sin_r = jnp.cos(relative_yaw), jnp.sin(relative_yaw)
     dx, dy = predictions[..., 0] - ego[..., 0], predictions[..., 1] - ego[..., 1]
     agent_vx = _first_repeated_diff(predictions[..., 0], dt)

@@ -25,6 +25,7 @@ import jax
 import numpy as np
 from flax import struct
 
+from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.sim.idm import AgentPaths
 from dtpp_jax.sim.world import NO_LANE, SimScenario
 
@@ -178,7 +179,7 @@ def _match_lane(xy: np.ndarray, heading: float, lanes: _LaneTable
     t = np.clip(np.sum((xy - lanes.starts) * lanes.deltas, axis=1) / length_sq, 0.0, 1.0)
     foot = lanes.starts + t[:, None] * lanes.deltas
     distance = np.linalg.norm(foot - xy, axis=1)
-    turn = np.abs(_wrap(np.arctan2(lanes.deltas[:, 1], lanes.deltas[:, 0]) - heading))
+    turn = np.abs(wrap_angle(np.arctan2(lanes.deltas[:, 1], lanes.deltas[:, 0]) - heading))
     distance = np.where((turn <= MATCH_HEADING_RAD) & (distance <= lanes.match_radius),
                         distance, np.inf)
     best = int(np.argmin(distance))
@@ -235,11 +236,7 @@ def _length(line: np.ndarray) -> float:
 def _turn(line: np.ndarray, following: np.ndarray) -> float:
     """Heading change (rad) from the end of `line` to the start of `following`."""
     a, b = line[-1] - line[-2], following[1] - following[0]
-    return float(_wrap(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))
-
-
-def _wrap(angle):
-    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+    return float(wrap_angle(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))
 
 
 def _empty(count: int, samples: int) -> dict[str, np.ndarray]:

@@ -13,6 +13,7 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
+from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.sim_config import VehicleConfig
 
@@ -62,7 +63,7 @@ def bicycle_step(state: EgoState, accel_command, steer_rate_command, dt: float =
     return EgoState(
         x=state.x + state.v * jnp.cos(state.yaw) * dt,
         y=state.y + state.v * jnp.sin(state.yaw) * dt,
-        yaw=geometry.wrap_angle(state.yaw + yaw_rate * dt),
+        yaw=wrap_angle(state.yaw + yaw_rate * dt),
         v=v, accel=accel, steer=steer, steer_rate=(steer - state.steer) / dt,
         yaw_rate=v * jnp.tan(steer) / cfg.wheelbase)
 

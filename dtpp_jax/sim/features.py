@@ -32,12 +32,13 @@ from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.geometry import (FAR_DISTANCE_M, FAR_SQUARED_DISTANCE_M2, points_to_frame,
+                               vectors_to_frame, wrap_angle)
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim.world import SimScenario
 
 MAP_RADIUS_M = sn.MAP_RADIUS_M
 MISALIGNED_PENALTY_M = 1e4  # path samples heading away from the ego lose to aligned ones
-FAR = 1e9  # squared-distance stand-in for "not eligible" (finite: no inf arithmetic)
 RUN_SPARE = 8  # extra lane candidates whose runs are checked (see _lane_rows)
 CUT_BACK_SAMPLES = 50  # the re-cut may move back 5 m (the ego drifts back onto its path) ...
 CUT_AHEAD_SAMPLES = 400  # ... and on 40 m per step (more than 0.1 s at any speed)
@@ -119,8 +120,8 @@ def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None
         path_cut = path_cut_index(world, pose)
     paths, paths_valid = _recut_paths(world, pose, path_cut, scene_cfg.path_samples)
     return Scene(
-        ego_past=jnp.concatenate([_to_frame(history[:, :2], pose),
-                                  _wrap(history[:, 2:3] - pose[2]), history[:, 3:]], axis=-1),
+        ego_past=jnp.concatenate([points_to_frame(history[:, :2], pose),
+                                  wrap_angle(history[:, 2:3] - pose[2]), history[:, 3:]], axis=-1),
         agents_past=agents_past, agents_past_valid=agents_past_valid, agents_valid=agents_valid,
         lanes=lanes, lanes_valid=lanes_valid, crosswalks=crosswalks,
         crosswalks_valid=crosswalks_valid, route_lanes=route[..., :3],
@@ -158,23 +159,6 @@ def _ego_columns(history, steps: int):
     return jnp.concatenate([history[:, :4], zero, history[:, 4:5], zero], axis=-1)
 
 
-def _wrap(angle):
-    return jnp.pi - jnp.mod(jnp.pi - angle, 2.0 * jnp.pi)  # (-pi, pi], as paths.wrap_angle
-
-
-def _to_frame(xy, pose):
-    """World points (..., 2) -> the frame of pose (3,) [x, y, yaw]."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    dx, dy = xy[..., 0] - pose[0], xy[..., 1] - pose[1]
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
-
-
-def _rotate_into(v, yaw):
-    """World vectors (..., 2) -> components in a frame of heading `yaw` ()."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
-
-
 def _squared_distance(xy, pose):
     return (xy[..., 0] - pose[0]) ** 2 + (xy[..., 1] - pose[1]) ** 2
 
@@ -184,7 +168,8 @@ def _nearest_k(distance, eligible, count: int):
     first (ties: lower index first), and whether each pick is eligible (count,)."""
     n = distance.shape[0]
     if n < count:  # static shapes: pad with ineligible entries
-        distance = jnp.concatenate([distance, jnp.full((count - n,), FAR, distance.dtype)])
+        pad = jnp.full((count - n,), FAR_SQUARED_DISTANCE_M2, distance.dtype)
+        distance = jnp.concatenate([distance, pad])
         eligible = jnp.concatenate([eligible, jnp.zeros((count - n,), bool)])
     _, index = jax.lax.top_k(jnp.where(eligible, -distance, -jnp.inf), count)
     return jnp.minimum(index, n - 1), eligible[index]
@@ -211,8 +196,8 @@ def _agents(world: SimScenario, objects: ObjectWindow, pose, cfg: SceneConfig):
     yaw_rate = jnp.take_along_axis(yaw_rate, fill, axis=1)
     types = jnp.broadcast_to(world.object_types[rows][:, None, :], states.shape[:2] + (3,))
     features = jnp.concatenate([
-        _to_frame(states[..., :2], pose), _wrap(states[..., 2:3] - pose[2]),
-        _rotate_into(states[..., 3:5], pose[2]), yaw_rate[..., None], states[..., 5:7], types],
+        points_to_frame(states[..., :2], pose), wrap_angle(states[..., 2:3] - pose[2]),
+        vectors_to_frame(states[..., 3:5], pose[2]), yaw_rate[..., None], states[..., 5:7], types],
         axis=-1)
     return jnp.where(chosen[:, None, None], features, 0.0), observed, chosen
 
@@ -221,7 +206,7 @@ def _observed_rate(heading, observed, dt: float):
     """(A, W) yaw rate (rad/s): backward difference where the previous step is observed,
     else forward, else 0 (cut_sample's rule)."""
     pair = observed[:, 1:] & observed[:, :-1]
-    rate = jnp.where(pair, _wrap(heading[:, 1:] - heading[:, :-1]) / dt, 0.0)
+    rate = jnp.where(pair, wrap_angle(heading[:, 1:] - heading[:, :-1]) / dt, 0.0)
     zero = jnp.zeros_like(rate[:, :1])
     backward = jnp.concatenate([zero, rate], axis=1)
     forward = jnp.concatenate([rate, zero], axis=1)
@@ -237,7 +222,7 @@ def _lane_nearest(world: SimScenario, pose):
 
     The only pass over every lane point per step (the cost that scales with L x Q)."""
     return jnp.min(jnp.where(world.lanes_valid, _squared_distance(world.lanes[..., :2], pose),
-                             FAR), axis=1)
+                             FAR_SQUARED_DISTANCE_M2), axis=1)
 
 
 def _lane_rows(world: SimScenario, pose, nearest, lights, eligible, count: int,
@@ -257,7 +242,7 @@ def _lane_rows(world: SimScenario, pose, nearest, lights, eligible, count: int,
     order, chosen = _nearest_k(jnp.arange(count + RUN_SPARE, dtype=nearest.dtype), usable,
                                count)
     rows = candidates[order]
-    points = _to_frame(world.lanes[rows, :, :2], pose)  # (count, Q, 2)
+    points = points_to_frame(world.lanes[rows, :, :2], pose)  # (count, Q, 2)
     xy, heading = jax.vmap(_resample_run, in_axes=(0, 0, 0, None))(
         points, start[order], stop[order], num_points)
     light = jnp.broadcast_to(lights[rows][:, None, :], (count, num_points, 4))
@@ -269,7 +254,7 @@ def _lane_rows(world: SimScenario, pose, nearest, lights, eligible, count: int,
 def _run_inside(points, valid, pose):
     """The run [start, stop) of consecutive points (Q, 2) within MAP_RADIUS_M of the ego that
     holds the lane's nearest point."""
-    distance = jnp.where(valid, _squared_distance(points, pose), FAR)
+    distance = jnp.where(valid, _squared_distance(points, pose), FAR_SQUARED_DISTANCE_M2)
     centre = jnp.argmin(distance)
     outside = distance > MAP_RADIUS_M ** 2
     index = jnp.arange(distance.shape[0])
@@ -297,13 +282,14 @@ def _resample_run(points, start, stop, num_points: int):
 def _crosswalks(world: SimScenario, pose, count: int):
     """(count, Qc, 3) nearest crosswalk outlines within the radius (ego frame) and mask."""
     distance = jnp.where(world.crosswalks_valid,
-                         _squared_distance(world.crosswalks[..., :2], pose), FAR)
+                         _squared_distance(world.crosswalks[..., :2], pose),
+                         FAR_SQUARED_DISTANCE_M2)
     nearest = jnp.min(distance, axis=1)
     eligible = world.crosswalks_valid[:, 0] & (nearest <= MAP_RADIUS_M ** 2)
     rows, chosen = _nearest_k(nearest, eligible, count)
     outline = world.crosswalks[rows]
-    features = jnp.concatenate([_to_frame(outline[..., :2], pose),
-                                _wrap(outline[..., 2:3] - pose[2])], axis=-1)
+    features = jnp.concatenate([points_to_frame(outline[..., :2], pose),
+                                wrap_angle(outline[..., 2:3] - pose[2])], axis=-1)
     valid = world.crosswalks_valid[rows] & chosen[:, None]
     return jnp.where(valid[..., None], features, 0.0), valid
 
@@ -316,14 +302,14 @@ def path_cut_index(world: SimScenario, pose, previous=None):
     rear-axle pose (3,) among those heading within 90 degrees of it (when any), searched in
     [previous - CUT_BACK_SAMPLES, previous + CUT_AHEAD_SAMPLES] when `previous` (P,) int32
     (the last step's cut) is given, else over the whole path."""
-    aligned = jnp.abs(_wrap(world.paths[..., 2] - pose[2])) <= 0.5 * jnp.pi
+    aligned = jnp.abs(wrap_angle(world.paths[..., 2] - pose[2])) <= 0.5 * jnp.pi
     cost = jnp.sqrt(_squared_distance(world.paths[..., :2], pose))
     eligible = world.paths_valid
     if previous is not None:
         index = jnp.arange(world.paths.shape[1])[None, :]
         eligible = eligible & (index >= previous[:, None] - CUT_BACK_SAMPLES) & (
             index <= previous[:, None] + CUT_AHEAD_SAMPLES)
-    cost = jnp.where(eligible, cost + jnp.where(aligned, 0.0, MISALIGNED_PENALTY_M), FAR)
+    cost = jnp.where(eligible, cost + jnp.where(aligned, 0.0, MISALIGNED_PENALTY_M), FAR_DISTANCE_M)
     return jnp.argmin(cost, axis=1).astype(jnp.int32)
 
 
@@ -335,8 +321,8 @@ def _recut_paths(world: SimScenario, pose, first, samples: int):
     clipped = jnp.minimum(index, total - 1)
     rows = jnp.take_along_axis(world.paths, clipped[..., None], axis=1)
     valid = jnp.take_along_axis(world.paths_valid, clipped, axis=1) & (index < total)
-    features = jnp.concatenate([_to_frame(rows[..., :2], pose),
-                                _wrap(rows[..., 2:3] - pose[2]), rows[..., 3:4]], axis=-1)
+    features = jnp.concatenate([points_to_frame(rows[..., :2], pose),
+                                wrap_angle(rows[..., 2:3] - pose[2]), rows[..., 3:4]], axis=-1)
     return jnp.where(valid[..., None], features, 0.0), valid
 
 
@@ -350,12 +336,12 @@ def _speed_limit(world: SimScenario, rows, chosen, pose, rear_axle_offset_m: flo
                         pose[1] + rear_axle_offset_m * jnp.sin(pose[2])])
     lanes = world.lanes[rows]  # (count, Q, 3)
     distance = jnp.sqrt(_squared_distance(lanes[..., :2], centre))
-    turn = jnp.abs(_wrap(lanes[..., 2] - pose[2]))
+    turn = jnp.abs(wrap_angle(lanes[..., 2] - pose[2]))
     match = (world.lanes_valid[rows] & chosen[:, None]
              & (distance <= sn.ROUTE_MATCH_DISTANCE_M) & (turn <= sn.ROUTE_MATCH_HEADING_RAD))
     on_route = match & world.lane_on_route[rows][:, None]
-    nearest = jnp.min(jnp.where(match, distance, FAR), axis=1)  # (count,)
-    nearest_route = jnp.min(jnp.where(on_route, distance, FAR), axis=1)
+    nearest = jnp.min(jnp.where(match, distance, FAR_DISTANCE_M), axis=1)  # (count,)
+    nearest_route = jnp.min(jnp.where(on_route, distance, FAR_DISTANCE_M), axis=1)
     lane = rows[jnp.where(jnp.any(on_route), jnp.argmin(nearest_route), jnp.argmin(nearest))]
     known = jnp.any(match) & world.lane_speed_limit_valid[lane]
     return jnp.where(known, world.lane_speed_limit[lane], jnp.float32(default))

@@ -1,4 +1,5 @@
-"""Planar geometry for the simulator: angles, oriented boxes, polylines, polygons.
+"""Planar geometry for the simulator: oriented boxes, polylines, polygons (angles, frames
+and the far stand-ins: dtpp_jax.geometry).
 
 Units: metres and radians; headings counter-clockwise from +x. Every function works on one
 element (shapes below) and is meant to be `jax.vmap`ped; none calls `jax.jit`.
@@ -8,14 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-# Distance used when nothing valid is in reach (finite so that min/argmin stay well defined).
-FAR = 1e6
-
-
-def wrap_angle(angle):
-    """Wrap radians to (-pi, pi]. Any shape."""
-    wrapped = jnp.mod(angle + jnp.pi, 2.0 * jnp.pi) - jnp.pi
-    return jnp.where(wrapped == -jnp.pi, jnp.pi, wrapped)
+from dtpp_jax.geometry import FAR_DISTANCE_M, wrap_angle
 
 
 def heading_vector(yaw):
@@ -105,7 +99,7 @@ def project_to_polyline(point, points, valid):
 
     Args:
       point: (2,) m. points: (Q, 2) m. valid: (Q,) bool, a prefix (padding at the end).
-    Returns dict of () arrays: `distance` (m, FAR without a valid segment), `s` (arc length of
+    Returns dict of () arrays: `distance` (m, FAR_DISTANCE_M without a valid segment), `s` (arc length of
     the foot point, m), `lateral` (signed offset, + left of the direction of travel, m),
     `heading` (segment heading, rad), `segment` (int index), `fraction` (foot position in
     the segment, [0, 1]).
@@ -117,7 +111,7 @@ def project_to_polyline(point, points, valid):
     t = jnp.clip(t, 0.0, 1.0)
     foot = start + t[:, None] * delta
     distance = jnp.linalg.norm(point[None, :] - foot, axis=-1)
-    distance = jnp.where(segments_valid(valid), distance, FAR)
+    distance = jnp.where(segments_valid(valid), distance, FAR_DISTANCE_M)
     segment = jnp.argmin(distance)
     along = polyline_arclength(points, valid)[segment] + t[segment] * jnp.sqrt(length_sq[segment])
     seg_delta = delta[segment]
@@ -151,7 +145,7 @@ def distance_to_polygon_boundary(point, vertices, valid):
         jnp.sum(delta * delta, axis=-1), 1e-12)
     foot = start + jnp.clip(t, 0.0, 1.0)[:, None] * delta
     distance = jnp.linalg.norm(point[None, :] - foot, axis=-1)
-    return jnp.min(jnp.where(valid, distance, FAR))
+    return jnp.min(jnp.where(valid, distance, FAR_DISTANCE_M))
 
 
 def _next_vertices(vertices, valid):

@@ -62,7 +62,11 @@ class IDMAgents:
 
 
 def path_pose(points, valid, s):
-    """Pose (3,) [x, y, heading] at arc length s (m) on a path (S, 3) with mask (S,)."""
+    """Pose (3,) [x, y, heading] at arc length s (m) on a path (S, 3) with mask (S,).
+
+    Arc length is measured along the polyline (samples at any spacing) and the heading is
+    the segment's chord direction; baselines.path_pose instead reads uniformly spaced
+    samples and interpolates their stored yaw."""
     arclength = geometry.polyline_arclength(points[:, :2], valid)
     last = jnp.maximum(jnp.sum(valid) - 1, 1)
     segment = jnp.clip(jnp.searchsorted(arclength, s, side="right") - 1, 0, last - 1)

@@ -45,6 +45,8 @@ from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.geometry import (FAR_DISTANCE_M, FAR_SQUARED_DISTANCE_M2, poses_from_frame,
+                               poses_to_frame, wrap_angle)
 from dtpp_jax.planner.interface import PlannerInput
 from dtpp_jax.sim import bicycle, drivable_map, features, geometry, idm, scores, tracker
 from dtpp_jax.sim.agent_paths import ReactiveAgents
@@ -161,12 +163,12 @@ def simulate(planner_fn: Callable, params, world: SimScenario, key,
         future = jax.lax.dynamic_slice_in_dim(expert_poses, t0 + k + 1, scene_cfg.future_steps)
         future_valid = jax.lax.dynamic_slice_in_dim(expert_valid, t0 + k + 1,
                                                     scene_cfg.future_steps)
-        inputs = PlannerInput(scene=scene, expert=to_frame(future, pose),
+        inputs = PlannerInput(scene=scene, expert=poses_to_frame(future, pose),
                               expert_valid=future_valid,
-                              previous_plan=to_frame(carry.previous_plan, pose),
+                              previous_plan=poses_to_frame(carry.previous_plan, pose),
                               previous_valid=carry.previous_valid)
         result = planner_fn(params, inputs, jax.random.fold_in(key, k))
-        plan = from_frame(result.plan.astype(jnp.float32), pose)
+        plan = poses_from_frame(result.plan.astype(jnp.float32), pose)
         ego = tracker.track_step(carry.ego, plan_reference(plan), dt, cfg=sim_cfg)
         history = jnp.concatenate([carry.history[1:], features.ego_history_row(
             ego.x, ego.y, ego.yaw, ego.v, ego.accel, ego.yaw_rate)[None]], axis=0)
@@ -229,9 +231,9 @@ def replay_inputs(world: SimScenario, out: ClosedLoopOutput, step: int, *,
     previous = jnp.asarray(out.plans)[(step - 1) // PLAN_EVERY] if stored else \
         jnp.zeros((scene_cfg.future_steps, 3), jnp.float32)
     return PlannerInput(
-        scene=scene, expert=to_frame(expert_poses[start: start + scene_cfg.future_steps], pose),
+        scene=scene, expert=poses_to_frame(expert_poses[start: start + scene_cfg.future_steps], pose),
         expert_valid=expert_valid[start: start + scene_cfg.future_steps],
-        previous_plan=to_frame(previous, pose), previous_valid=jnp.bool_(stored))
+        previous_plan=poses_to_frame(previous, pose), previous_valid=jnp.bool_(stored))
 
 
 def departure_step(out: ClosedLoopOutput, world: SimScenario, *, threshold_m: float = 2.0
@@ -248,28 +250,12 @@ def departure_step(out: ClosedLoopOutput, world: SimScenario, *, threshold_m: fl
 # ------------------------------------------------------------------------------- frames
 
 
-def to_frame(poses, pose):
-    """World poses (..., 3) [x, y, yaw] -> the frame of pose (3,) (rear axle, heading 0)."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    dx, dy = poses[..., 0] - pose[0], poses[..., 1] - pose[1]
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy,
-                      geometry.wrap_angle(poses[..., 2] - pose[2])], axis=-1)
-
-
-def from_frame(poses, pose):
-    """Poses (..., 3) in the frame of pose (3,) -> world poses (..., 3)."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    x, y = poses[..., 0], poses[..., 1]
-    return jnp.stack([pose[0] + c * x - s * y, pose[1] + s * x + c * y,
-                      geometry.wrap_angle(poses[..., 2] + pose[2])], axis=-1)
-
-
 def plan_reference(plan):
     """Tracker reference (T + 1, 3) from a world plan (T, 3) at t = dt .. T dt: the plan's
     t = 0 pose (linear extrapolation back from its first two poses) followed by the plan."""
     start_xy = 2.0 * plan[0, :2] - plan[1, :2]
-    start_yaw = plan[0, 2] - geometry.wrap_angle(plan[1, 2] - plan[0, 2])
-    start = jnp.concatenate([start_xy, geometry.wrap_angle(start_yaw)[None]])
+    start_yaw = plan[0, 2] - wrap_angle(plan[1, 2] - plan[0, 2])
+    start = jnp.concatenate([start_xy, wrap_angle(start_yaw)[None]])
     return jnp.concatenate([start[None], plan], axis=0)
 
 
@@ -298,7 +284,7 @@ def _initial_ego(world: SimScenario, t0: int, dt: float, sim_cfg: SimConfig) -> 
     earlier_valid = world.ego_valid[t0 - ACCEL_WINDOW_STEPS]
     accel = jnp.where(earlier_valid, (now[3] - world.ego_log[t0 - ACCEL_WINDOW_STEPS, 3])
                       / (ACCEL_WINDOW_STEPS * dt), 0.0)
-    yaw_rate = jnp.where(world.ego_valid[t0 - 1], geometry.wrap_angle(now[2] - before[2]) / dt, 0.0)
+    yaw_rate = jnp.where(world.ego_valid[t0 - 1], wrap_angle(now[2] - before[2]) / dt, 0.0)
     moving = now[3] > 1.0
     curvature = jnp.where(moving, yaw_rate / jnp.where(moving, now[3], 1.0), 0.0)
     vehicle = sim_cfg.vehicle
@@ -394,7 +380,7 @@ def metric_map(world: SimScenario, ego_xy, *, num_lanes: int = METRIC_LANES,
     lanes_xy, lanes_valid = world.lanes[..., :2], world.lanes_valid
     sampled = ego_xy[::5]  # every 0.5 s is enough to find the lanes the ego passes
     gaps = jnp.min(jnp.where(lanes_valid[None], jnp.sum(
-        (lanes_xy[None] - sampled[:, None, None]) ** 2, axis=-1), geometry.FAR), axis=(0, 2))
+        (lanes_xy[None] - sampled[:, None, None]) ** 2, axis=-1), FAR_SQUARED_DISTANCE_M2), axis=(0, 2))
     count = min(num_lanes, lanes_xy.shape[0])
     usable = jnp.sum(lanes_valid, axis=-1) >= 2
     _, rows = jax.lax.top_k(jnp.where(usable, -gaps, -jnp.inf), count)
@@ -437,10 +423,10 @@ def ego_speed_limits(world: SimScenario, rows, ego_rows, *, sim_cfg: SimConfig =
     valid = world.lanes_valid[jnp.maximum(rows, 0)] & (rows >= 0)[:, None]
     distance = jnp.hypot(lanes[None, ..., 0] - centre[:, None, None, 0],
                          lanes[None, ..., 1] - centre[:, None, None, 1])  # (T, K, Q)
-    turn = jnp.abs(geometry.wrap_angle(lanes[None, ..., 2] - ego_rows[:, None, None, 2]))
+    turn = jnp.abs(wrap_angle(lanes[None, ..., 2] - ego_rows[:, None, None, 2]))
     match = valid[None] & (distance <= sn.ROUTE_MATCH_DISTANCE_M) & (
         turn <= sn.ROUTE_MATCH_HEADING_RAD)
-    nearest = jnp.min(jnp.where(match, distance, geometry.FAR), axis=-1)  # (T, K)
+    nearest = jnp.min(jnp.where(match, distance, FAR_DISTANCE_M), axis=-1)  # (T, K)
     lane = jnp.maximum(rows, 0)[jnp.argmin(nearest, axis=-1)]  # (T,)
     limits, limits_known = connector_speed_limits(
         world.lane_speed_limit, world.lane_speed_limit_valid, world.lane_successors,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.sim import bicycle, geometry
 from dtpp_jax.sim.bicycle import EgoState
 from dtpp_jax.sim.sim_config import SimConfig
@@ -32,7 +33,7 @@ def reference_profiles(reference, dt: float, *, cfg: SimConfig = SimConfig()):
     """
     step = reference[1:, :2] - reference[:-1, :2]
     along = jnp.sum(step * geometry.heading_vector(reference[:-1, 2]), axis=-1)
-    turn = geometry.wrap_angle(reference[1:, 2] - reference[:-1, 2])
+    turn = wrap_angle(reference[1:, 2] - reference[:-1, 2])
     moving = jnp.abs(along) > cfg.tracker.min_curvature_distance
     curvature = jnp.where(moving, turn / jnp.where(moving, along, 1.0), 0.0)
     return along / dt, curvature
@@ -75,7 +76,7 @@ def _lateral_lqr(state: EgoState, reference_pose, accel, curvatures, dt: float, 
     """Constant steering rate (rad/s) minimising the lateral cost after the horizon -> ()."""
     offset = jnp.stack([state.x - reference_pose[0], state.y - reference_pose[1]])
     normal = geometry.heading_vector(reference_pose[2] + 0.5 * jnp.pi)
-    initial = jnp.stack([jnp.sum(offset * normal), geometry.wrap_angle(state.yaw - reference_pose[2]),
+    initial = jnp.stack([jnp.sum(offset * normal), wrap_angle(state.yaw - reference_pose[2]),
                          state.steer])
     speeds = state.v + accel * dt * jnp.arange(curvatures.shape[0], dtype=jnp.float32)
     transition, input_gain, drift = _lateral_rollout_matrices(speeds, curvatures, dt, cfg=cfg)

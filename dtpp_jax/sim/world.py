@@ -38,6 +38,7 @@ from flax import struct
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.geometry import vectors_to_frame, wrap_angle
 from dtpp_jax.sim import drivable_map
 from dtpp_jax.sim.sim_config import VehicleConfig
 
@@ -231,7 +232,7 @@ def sim_scenario_from_scenarionet(scenario: Mapping | sn.PreparedScenario, *, nu
                               prep.map_features, prep.source)
     drivable, drivable_cut = _drivable_polygons(prep, origin, driven, cfg)
     crosswalks, crosswalk_cut = _crosswalks(prep.crosswalks, origin, driven, cfg, scene_cfg)
-    pose = np.array([*(rear[t0] - origin), paths.wrap_angle(tracks.heading[ego, t0])])
+    pose = np.array([*(rear[t0] - origin), wrap_angle(tracks.heading[ego, t0])])
     ref = _world_paths(prep, tracks, ego, t0, pose, origin, route_lanes, cfg, scene_cfg,
                        planner_cfg)
     route, route_valid, route_cut = _expert_route(ego_part["ego_log"], ego_part["ego_valid"],
@@ -258,9 +259,9 @@ def _ego_log(tracks, ego: int, rear: np.ndarray, origin: np.ndarray, steps: np.n
     idx, inside = _log_index(steps, tracks.valid.shape[1])
     valid = inside & tracks.valid[ego, idx]
     heading = tracks.heading[ego, idx]
-    body_v = sn._rotate(tracks.velocity[ego, idx], -heading)
-    body_a = sn._rotate(tracks.accel[ego, idx], -heading)
-    wrapped = paths.wrap_angle(heading)[:, None]
+    body_v = vectors_to_frame(tracks.velocity[ego, idx], heading)
+    body_a = vectors_to_frame(tracks.accel[ego, idx], heading)
+    wrapped = wrap_angle(heading)[:, None]
     log = np.concatenate([rear[idx] - origin, wrapped, body_v, body_a], axis=1)
     centre = np.concatenate([tracks.xy[ego, idx] - origin, wrapped], axis=1)
     size = tracks.size[ego, int(np.flatnonzero(tracks.valid[ego])[-1])]
@@ -309,7 +310,7 @@ def _objects(tracks, ego: int, steps: np.ndarray, origin: np.ndarray, cfg: World
                               cfg.object_radius_m, cfg.max_objects)
     rows, valid = rows[keep], valid[keep]
     states = np.concatenate([
-        tracks.xy[rows][:, idx] - origin, paths.wrap_angle(tracks.heading[rows][:, idx])[..., None],
+        tracks.xy[rows][:, idx] - origin, wrap_angle(tracks.heading[rows][:, idx])[..., None],
         tracks.velocity[rows][:, idx], tracks.size[rows][:, idx]], axis=-1)
     states = np.where(valid[..., None], states, 0.0).astype(np.float32)
     types = np.zeros((len(rows), 3), np.float32)
@@ -502,7 +503,7 @@ def _extend_path(xy: np.ndarray, lines: list[np.ndarray], successors: list[list[
 def _turn(line: np.ndarray, following: np.ndarray) -> float:
     """Heading change (rad) from the end of `line` to the start of `following`."""
     a, b = line[-1] - line[-2], following[1] - following[0]
-    return float(paths.wrap_angle(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))
+    return float(wrap_angle(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))
 
 
 def _lane_under(point: np.ndarray, heading: float, lines: list[np.ndarray], *,
@@ -523,7 +524,7 @@ def _lane_under(point: np.ndarray, heading: float, lines: list[np.ndarray], *,
         start, delta = line[:-1], np.diff(line, axis=0)
         t = np.clip(np.sum((point - start) * delta, 1) / np.sum(delta ** 2, 1), 0.0, 1.0)
         distance = np.linalg.norm(start + t[:, None] * delta - point, axis=1)
-        aligned = np.abs(paths.wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - heading))
+        aligned = np.abs(wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - heading))
         distance = np.where(aligned <= EXTEND_MATCH_HEADING_RAD, distance, np.inf)
         j = int(np.argmin(distance))
         if distance[j] <= best_distance:

@@ -20,9 +20,9 @@ import optax
 
 from dtpp_jax import model
 from dtpp_jax.config import Config
+from dtpp_jax.masked import masked_mean
 from dtpp_jax.planner.plan import plan
 from dtpp_jax.scene import Sample, Scene
-from dtpp_jax.training import losses
 from dtpp_jax.training.step import sample_losses
 
 
@@ -50,7 +50,7 @@ def irl_loss(weights: jax.Array, params, batch: Sample, *, cfg: Config) -> jax.A
         return s1 + cfg.loss.stage2_weight * s2, terms.stage1_label_valid
 
     values, valid = jax.vmap(one)(batch)
-    return losses.masked_mean(values, valid)
+    return masked_mean(values, valid)
 
 
 def selected_branch_probability(weights: jax.Array, params, scene: Scene, *, cfg: Config,

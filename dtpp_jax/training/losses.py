@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from dtpp_jax.geometry import wrap_angle_atan2
+
 
 @struct.dataclass
 class BranchLabel:
@@ -46,17 +48,6 @@ def smooth_l1(error: jax.Array, beta: float) -> jax.Array:
     return jnp.where(abs_error < beta, 0.5 * error**2 / beta, abs_error - 0.5 * beta)
 
 
-def wrap_angle(angle: jax.Array) -> jax.Array:
-    """Wrap radians to (-pi, pi]."""
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
-
-
-def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of `values` where `mask` (broadcastable) is True; 0 when nothing is valid."""
-    mask = jnp.broadcast_to(mask, values.shape).astype(values.dtype)
-    return jnp.sum(values * mask) / jnp.maximum(jnp.sum(mask), 1.0)
-
-
 def trajectory_smooth_l1(prediction: jax.Array, truth: jax.Array, valid: jax.Array, *,
                          beta: float, wrap_heading: bool = True) -> jax.Array:
     """Smooth L1 over (x, y, heading), summed over coordinates (and any leading axes such
@@ -68,7 +59,7 @@ def trajectory_smooth_l1(prediction: jax.Array, truth: jax.Array, valid: jax.Arr
     """
     error = prediction - truth
     if wrap_heading:
-        error = error.at[..., 2].set(wrap_angle(error[..., 2]))
+        error = error.at[..., 2].set(wrap_angle_atan2(error[..., 2]))
     terms = jnp.where(valid[..., None], smooth_l1(error, beta), 0.0)
     return jnp.sum(terms) / prediction.shape[-2]
 

@@ -15,6 +15,7 @@ from flax import struct
 
 from dtpp_jax import model
 from dtpp_jax.config import Config
+from dtpp_jax.masked import masked_mean
 from dtpp_jax.planner.branches import first_stage_branches
 from dtpp_jax.planner.plan import PlanOutput, initial_state, run_tree
 from dtpp_jax.scene import Sample
@@ -117,14 +118,14 @@ def sample_losses(params, sample: Sample, *, cfg: Config, dropout_key=None, key=
         aux=aux2, aux_3s=aux1, weight_penalty=penalty,
         stage1_label_valid=label1.valid, stage2_label_valid=label2.valid,
         stage1_irl_correct=correct1, stage2_irl_correct=correct2,
-        plan_ade=losses.masked_mean(plan_error, truth.ego_future_valid),
+        plan_ade=masked_mean(plan_error, truth.ego_future_valid),
         plan_fde=plan_error[-1],
-        plan_ade_3s=losses.masked_mean(plan_error[:k3 + 1], truth.ego_future_valid[:k3 + 1]),
+        plan_ade_3s=masked_mean(plan_error[:k3 + 1], truth.ego_future_valid[:k3 + 1]),
         plan_fde_3s=plan_error[k3],
-        prediction_ade=losses.masked_mean(agent_error, agent_valid),
-        prediction_fde=losses.masked_mean(agent_error[:, -1], agent_valid[:, -1]),
-        prediction_ade_3s=losses.masked_mean(agent_error[:, :k3 + 1], agent_valid[:, :k3 + 1]),
-        prediction_fde_3s=losses.masked_mean(agent_error[:, k3], agent_valid[:, k3]),
+        prediction_ade=masked_mean(agent_error, agent_valid),
+        prediction_fde=masked_mean(agent_error[:, -1], agent_valid[:, -1]),
+        prediction_ade_3s=masked_mean(agent_error[:, :k3 + 1], agent_valid[:, :k3 + 1]),
+        prediction_fde_3s=masked_mean(agent_error[:, k3], agent_valid[:, k3]),
         plan_is_closest=(t.best_child == label2.index) & label2.valid,
     )
     return metrics, out
@@ -135,7 +136,7 @@ def batch_metrics(per_sample: SampleLosses) -> dict[str, jax.Array]:
     mean = lambda x: jnp.mean(x.astype(jnp.float32))  # noqa: E731
 
     def over(x, mask):
-        return losses.masked_mean(x.astype(jnp.float32), mask)
+        return masked_mean(x.astype(jnp.float32), mask)
 
     v1, v2 = per_sample.stage1_label_valid, per_sample.stage2_label_valid
     return {
@@ -161,12 +162,6 @@ def batch_metrics(per_sample: SampleLosses) -> dict[str, jax.Array]:
         "prediction/fde_3s": mean(per_sample.prediction_fde_3s),
         "plan/closest_selected": over(per_sample.plan_is_closest, v2),
     }
-
-
-def global_norm(tree) -> jax.Array:
-    """The L2 norm () over all leaves of a pytree of arrays."""
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32)))
-                        for x in jax.tree_util.tree_leaves(tree)))
 
 
 def dropout_keys(key: jax.Array, count: int) -> jax.Array:
@@ -224,7 +219,8 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation) -> Tra
                                       teacher_forcing=forcing)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics = dict(metrics, grad_norm=global_norm(grads))
+        grads_f32 = jax.tree.map(lambda x: x.astype(jnp.float32), grads)  # bf16 leaves sum in f32
+        metrics = dict(metrics, grad_norm=optax.tree.norm(grads_f32))
         return params, opt_state, metrics
 
     return step

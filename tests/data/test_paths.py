@@ -9,6 +9,7 @@ from shared_data import NUPLAN_DIR, require
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths as P
 from dtpp_jax.data.nuplan import load_nuplan_npz
+from dtpp_jax.geometry import wrap_angle
 
 SCENE, PLANNER = SceneConfig(), PlannerConfig()
 SPACING = PLANNER.path_spacing
@@ -73,7 +74,7 @@ def test_offset_ego_joins_lane_smoothly():
     assert_well_formed(ref)
     path = ref.paths[0][ref.valid[0]].astype(np.float64)
     np.testing.assert_allclose(path[0, :2], ego[:2], atol=1e-5)  # starts at the ego...
-    assert abs(P.wrap_angle(path[0, 2] - ego[2])) < 0.02  # ...along its heading
+    assert abs(wrap_angle(path[0, 2] - ego[2])) < 0.02  # ...along its heading
     joined = path[:, 0] >= max(P.JOIN_TARGETS_M) + 0.5
     np.testing.assert_allclose(path[joined, 1], 0.0, atol=0.02)  # on the lane after the join
     np.testing.assert_allclose(path[joined, 2], 0.0, atol=0.01)
@@ -103,7 +104,7 @@ def test_heading_and_curvature_of_circle():
     s = np.arange(0, 30.0, SPACING)
     xy = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], -1)
     yaw, kappa = P.heading_and_curvature(xy, SPACING)
-    np.testing.assert_allclose(P.wrap_angle(yaw[:-1] - (s[:-1] + SPACING / 2) / radius), 0,
+    np.testing.assert_allclose(wrap_angle(yaw[:-1] - (s[:-1] + SPACING / 2) / radius), 0,
                                atol=1e-4)
     np.testing.assert_allclose(kappa, 1.0 / radius, rtol=1e-3)
 
@@ -134,7 +135,7 @@ def test_world_frame_equivariance():
     np.testing.assert_allclose(here.cost, there.cost, rtol=1e-4)
     back = (there.paths[..., :2].astype(np.float64) - shift) @ rot
     np.testing.assert_allclose(back[here.valid], here.paths[..., :2][here.valid], atol=0.01)
-    dyaw = P.wrap_angle(there.paths[..., 2] - here.paths[..., 2] - theta)[here.valid]
+    dyaw = wrap_angle(there.paths[..., 2] - here.paths[..., 2] - theta)[here.valid]
     np.testing.assert_allclose(dyaw, 0.0, atol=2e-3)
     np.testing.assert_allclose(there.paths[..., 3][here.valid], here.paths[..., 3][here.valid],
                                atol=2e-3)

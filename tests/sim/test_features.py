@@ -8,6 +8,7 @@ import pytest
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim import features as F
 from dtpp_jax.sim import world as W
@@ -152,7 +153,7 @@ def test_recut_path_starts_at_ego_and_is_the_world_path_transformed(synthetic_wo
             assert scene.paths_valid[p, :n].all() and not scene.paths_valid[p, n:].any()
             np.testing.assert_allclose(scene.paths[p, :n, :2], local, atol=1e-3)
             np.testing.assert_allclose(scene.paths[p, :n, 2],
-                                       sn.paths.wrap_angle(expected[:, 2] - pose[2]), atol=1e-4)
+                                       wrap_angle(expected[:, 2] - pose[2]), atol=1e-4)
             np.testing.assert_allclose(scene.paths[p, :n, 3], expected[:, 3], atol=1e-6)
         best = scene.paths[0]
         assert np.linalg.norm(best[0, :2]) < 1.0 and abs(best[0, 2]) < 0.05

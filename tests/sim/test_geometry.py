@@ -93,13 +93,6 @@ def test_point_in_padded_polygon_and_boundary_distance():
     assert not bool(geometry.point_in_polygon(jnp.array([1.0, 0.5]), square[:2], valid[:2]))
 
 
-def test_wrap_angle_range():
-    angles = jnp.array([-np.pi, np.pi, 3 * np.pi, -0.1, 7.0])
-    wrapped = np.asarray(geometry.wrap_angle(angles))
-    assert np.all(wrapped > -np.pi) and np.all(wrapped <= np.pi)
-    np.testing.assert_allclose(np.cos(wrapped), np.cos(np.asarray(angles)), atol=1e-6)
-
-
 @pytest.mark.parametrize("window, order, deriv", [(5, 2, 1), (5, 3, 2), (15, 2, 1), (7, 2, 0)])
 def test_savgol_matches_scipy_interp_mode_for_odd_windows(window, order, deriv):
     signal = pytest.importorskip("scipy.signal")

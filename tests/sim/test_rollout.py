@@ -14,6 +14,7 @@ import pytest
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import Config
 from dtpp_jax.eval.planners import make_planner
+from dtpp_jax.geometry import poses_from_frame
 from dtpp_jax.sim import agent_paths, rollout, world as world_lib
 
 CFG = Config()
@@ -284,7 +285,7 @@ def test_replayed_inputs_reproduce_the_planners_stored_plans():
         inputs = rollout.replay_inputs(world, out, step, scene_cfg=CFG.scene,
                                        planner_cfg=CFG.planner)
         plan = idm(None, inputs, jax.random.PRNGKey(step)).plan
-        np.testing.assert_allclose(rollout.from_frame(plan, out.ego[step, :3]),
+        np.testing.assert_allclose(poses_from_frame(plan, out.ego[step, :3]),
                                    out.plans[step // rollout.PLAN_EVERY], atol=2e-3)
     assert rollout.departure_step(out, world) == int(np.argmax(np.sqrt(((
         out.ego[:-1, None, :2] - world.route[None, world.route_valid]) ** 2).sum(-1)).min(1)))

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dtpp_jax.geometry import wrap_angle
+
 
 def densify(points: np.ndarray, spacing: float) -> np.ndarray:
     """Insert points so no segment is longer than `spacing` m; (N, 2) -> (N', 2), ends kept."""
@@ -39,11 +41,6 @@ def with_zeros(points: np.ndarray) -> np.ndarray:
 
 
 def sumo_angle_to_yaw(angle_deg: np.ndarray) -> np.ndarray:
-    """SUMO angle (degrees clockwise from north, +y) -> yaw (radians CCW from +x) in [-pi, pi)."""
+    """SUMO angle (degrees clockwise from north, +y) -> yaw (radians CCW from +x) in (-pi, pi]."""
     yaw = np.pi / 2.0 - np.radians(np.asarray(angle_deg, np.float64))
     return wrap_angle(yaw)
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap radians to [-pi, pi)."""
-    return (np.asarray(angle, np.float64) + np.pi) % (2.0 * np.pi) - np.pi

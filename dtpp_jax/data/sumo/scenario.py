@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtpp_jax.data.sumo.geometry import sumo_angle_to_yaw, wrap_angle
+from dtpp_jax.data.sumo.geometry import sumo_angle_to_yaw
 from dtpp_jax.data.sumo.recorder import STEP_S, Recording
+from dtpp_jax.geometry import wrap_angle
 
 # SUMO signal characters -> ScenarioNet lane states ('g' = green, must yield; 'u' = red+amber).
 SIGNAL_STATES = {"G": "LANE_STATE_GO", "g": "LANE_STATE_GO", "y": "LANE_STATE_CAUTION",

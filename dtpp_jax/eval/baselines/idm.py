@@ -23,6 +23,7 @@ from dtpp_jax.eval.baselines.config import BaselineConfig
 from dtpp_jax.eval.baselines.path_geometry import (coarse_samples, lateral_profile, on_lanes,
                                                    path_pose, path_usable, project_on_path,
                                                    route_centreline)
+from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.idm import idm_acceleration
@@ -230,7 +231,7 @@ def offset_poses(line: Centreline, station, start_station, start_lateral, offset
     lateral, slope = lateral_profile(station, start_station, start_lateral, offset, blend)
     normal = geometry.heading_vector(centre[:, 2] + 0.5 * jnp.pi)
     xy = centre[:, :2] + lateral[:, None] * normal
-    yaw = geometry.wrap_angle(centre[:, 2] + jnp.arctan(slope))
+    yaw = wrap_angle(centre[:, 2] + jnp.arctan(slope))
     return jnp.concatenate([xy, yaw[:, None]], axis=-1)
 
 

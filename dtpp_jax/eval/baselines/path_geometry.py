@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from dtpp_jax.geometry import FAR_SQUARED_DISTANCE_M2, wrap_angle
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim import geometry
 
@@ -22,15 +23,18 @@ def path_usable(path_valid):
 
 
 def path_pose(path, path_valid, station, *, spacing: float):
-    """Interpolated pose (3,) [x, y, yaw] (m, rad) on a path at arc length `station` () m."""
+    """Interpolated pose (3,) [x, y, yaw] (m, rad) on a path at arc length `station` () m.
+
+    Sample k lies at k * spacing and the yaw is interpolated from the stored headings
+    (sim.idm.path_pose instead measures the polyline and uses chord headings)."""
     last_segment = jnp.maximum(jnp.sum(path_valid) - 2, 0)
     position = station / spacing
     start = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, last_segment)
     fraction = position - start
     here, after = path[start], path[start + 1]
     xy = here[:2] + fraction * (after[:2] - here[:2])
-    turn = geometry.wrap_angle(after[2] - here[2])
-    yaw = geometry.wrap_angle(here[2] + jnp.clip(fraction, 0.0, 1.0) * turn)
+    turn = wrap_angle(after[2] - here[2])
+    yaw = wrap_angle(here[2] + jnp.clip(fraction, 0.0, 1.0) * turn)
     return jnp.concatenate([xy, yaw[None]])
 
 
@@ -49,7 +53,7 @@ def project_on_path(points, path, path_valid, *, spacing: float):
     candidates = jnp.clip(near_coarse[:, None] + window[None, :], 0, num_samples - 1)  # (N, W)
     distance_sq = jnp.where(path_valid[candidates],
                             squared_distances(points, path[candidates, 0], path[candidates, 1]),
-                            geometry.FAR)
+                            FAR_SQUARED_DISTANCE_M2)
     nearest = jnp.take_along_axis(candidates, jnp.argmin(distance_sq, axis=-1)[:, None], axis=1)[:, 0]
     tangent = geometry.heading_vector(path[nearest, 2])
     offset = points - path[nearest, :2]
@@ -63,7 +67,7 @@ def nearest_sample(points, samples, samples_valid):
     shape = (points.shape[0], samples.shape[0])
     distance_sq = squared_distances(points, jnp.broadcast_to(samples[None, :, 0], shape),
                                     jnp.broadcast_to(samples[None, :, 1], shape))
-    return jnp.argmin(jnp.where(samples_valid[None, :], distance_sq, geometry.FAR), axis=-1)
+    return jnp.argmin(jnp.where(samples_valid[None, :], distance_sq, FAR_SQUARED_DISTANCE_M2), axis=-1)
 
 
 def squared_distances(points, x, y):

@@ -29,8 +29,9 @@ from dtpp_jax.eval.baselines.idm import (AgentForecast, Centreline, IDMRollout, 
                                          start_on_path, target_speed_limit)
 from dtpp_jax.eval.baselines.path_geometry import (coarse_samples, nearest_sample,
                                                    path_usable, project_on_path)
+from dtpp_jax.geometry import FAR_DISTANCE_M, wrap_angle
 from dtpp_jax.scene import Scene
-from dtpp_jax.sim import bicycle, geometry, tracker
+from dtpp_jax.sim import bicycle, tracker
 from dtpp_jax.sim.metrics import METRICS, MetricMap, Rollout
 
 MULTIPLIERS = ("no_ego_at_fault_collisions", "drivable_area_compliance",
@@ -72,7 +73,7 @@ def initial_ego_state(scene: Scene, *, cfg: Config,
     angle of the last step's heading change (0 below 1 m/s)."""
     vehicle = baseline.sim.vehicle
     speed = ego_speed(scene)
-    yaw_rate = geometry.wrap_angle(scene.ego_past[-1, 2] - scene.ego_past[-2, 2]) / cfg.scene.dt
+    yaw_rate = wrap_angle(scene.ego_past[-1, 2] - scene.ego_past[-2, 2]) / cfg.scene.dt
     moving = speed > 1.0
     curvature = jnp.where(moving, yaw_rate / jnp.where(moving, speed, 1.0), 0.0)
     steer = jnp.clip(jnp.arctan(vehicle.wheelbase * curvature), -vehicle.max_steer,
@@ -113,7 +114,7 @@ def scene_metric_map(scene: Scene, line: Centreline, *, cfg: Config,
     points = scene.lanes[..., :2].reshape(-1, 2)
     nearest = nearest_sample(points, samples[:, :2], ahead)
     gap = jnp.linalg.norm(points - samples[nearest, :2], axis=-1)
-    gap = jnp.where(scene.lanes_valid.reshape(-1), gap, geometry.FAR)
+    gap = jnp.where(scene.lanes_valid.reshape(-1), gap, FAR_DISTANCE_M)
     lane_gap = jnp.min(gap.reshape(scene.lanes.shape[:2]), axis=-1)
     count = min(baseline.metric_lanes, scene.lanes.shape[0])
     chosen = jax.lax.top_k(-lane_gap, count)[1]

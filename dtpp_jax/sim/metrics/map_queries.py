@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from dtpp_jax.geometry import FAR_DISTANCE_M
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.metrics.containers import MetricMap
 
@@ -26,7 +27,7 @@ def _segment_terms(points, lane_map: MetricMap):
     rel_y = points[:, 1, None, None] - start[None, :, :, 1]
     t = jnp.clip((rel_x * delta[None, :, :, 0] + rel_y * delta[None, :, :, 1]) / length_sq[None], 0.0, 1.0)
     distance = jnp.hypot(rel_x - t * delta[None, :, :, 0], rel_y - t * delta[None, :, :, 1])
-    return t, jnp.where(usable[None], distance, geometry.FAR)
+    return t, jnp.where(usable[None], distance, FAR_DISTANCE_M)
 
 
 def lane_gaps(points, lane_map: MetricMap):
