@@ -16,7 +16,8 @@ from flax import linen as nn
 
 from dtpp_jax.model.dropout import Dropout
 from dtpp_jax.model.kernels import Numerics
-from dtpp_jax.model.layers import FeedForward, LayerNorm, Linear, add_last, matmul, torch_uniform
+from dtpp_jax.model.initialization import torch_uniform
+from dtpp_jax.model.layers import FeedForward, LayerNorm, Linear, add_last, matmul
 
 
 def split_heads(x, num_heads: int):

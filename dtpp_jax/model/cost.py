@@ -17,7 +17,8 @@ from flax import linen as nn
 from dtpp_jax.config import ModelConfig
 from dtpp_jax.geometry import wrap_angle_atan2
 from dtpp_jax.model.kernels import Numerics, numerics_for
-from dtpp_jax.model.layers import MLP, PartsLinear, add_last, torch_uniform
+from dtpp_jax.model.initialization import torch_uniform
+from dtpp_jax.model.layers import MLP, PartsLinear, add_last
 
 EGO_FEATURE_NAMES = ("speed", "acceleration", "jerk", "lateral_acceleration")
 

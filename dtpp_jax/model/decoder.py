@@ -21,7 +21,8 @@ from dtpp_jax.model.attention import CrossAttentionBlock, SelfAttentionLayer, ma
 from dtpp_jax.model.kernels import numerics_for
 from dtpp_jax.model.kernels.common import cast_einsum as einsum
 from dtpp_jax.model.kernels.reference import scene_attention_mix, scene_attention_weights
-from dtpp_jax.model.layers import MLP, Linear, PartsLinear, normal_init
+from dtpp_jax.model.initialization import normal_init
+from dtpp_jax.model.layers import MLP, Linear, PartsLinear
 
 
 def time_token_count(steps: int, *, cfg: ModelConfig) -> int:
@@ -173,7 +174,7 @@ class Decoder(nn.Module):
         time_tokens = jnp.max(jnp.reshape(step_features, (branches, tokens, c.steps_per_token,
                                                           c.dim)), axis=2)  # (M, n, D)
         branch_embedding = step_features[:, steps - 1]  # (M, D)
-        time_embedding = self.param("time_embedding", normal_init(1.0),
+        time_embedding = self.param("time_embedding", normal_init(),
                                     (c.max_time_tokens, c.dim))
         tree = time_embedding[None, :tokens] + branch_embedding[:, None]  # (M, n, D)
         self.sow("intermediates", "branch_embedding", branch_embedding)

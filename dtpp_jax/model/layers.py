@@ -4,7 +4,7 @@ FFN.
 Every layer takes a resolved `numerics` (dtpp_jax.model.kernels.Numerics): its matmuls run
 through the kernel set's functions on operands of the compute dtype with float32
 accumulation; biases, normalisation and activations stay float32. Parameters are always
-float32. Linear kernels are (in, out): y = x @ W + b.
+float32. Linear kernels are (in, out): y = x @ W + b; initialisers: model.initialization.
 """
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import linen as nn
 
 from dtpp_jax.model.broadcast import along_last
 from dtpp_jax.model.dropout import dropout_words
+from dtpp_jax.model.initialization import torch_uniform
 from dtpp_jax.model.kernels import Numerics
 from dtpp_jax.model.kernels.common import cast_einsum, gelu
 
@@ -35,42 +35,6 @@ def einsum(spec: str, a, b, numerics: Numerics):
 def add_last(x, v):
     """x (..., D) + v (D,) with explicit broadcasting (rank promotion is disabled)."""
     return x + along_last(v, x.ndim)
-
-
-def _bucketed(draw, key, shape, dtype):
-    """Draw `shape` from a 1-D sample whose length is the next power of two.
-
-    Eager initialisation compiles one random kernel per distinct shape (slow on CPU);
-    bucketing the length bounds that to a handful of kernels.
-    """
-    size = int(np.prod(shape))
-    bucket = 1 << max(size - 1, 0).bit_length()
-    return jnp.reshape(draw(key, (bucket,), dtype)[:size], shape)
-
-
-def uniform_init(bound: float):
-    """Initializer U(-bound, bound)."""
-
-    def init(key, shape, dtype=jnp.float32):
-        # Drawn on [0, 1) and scaled afterwards: a bound inside the random call would
-        # compile one kernel per bound.
-        return (2.0 * _bucketed(jax.random.uniform, key, shape, dtype) - 1.0) * bound
-
-    return init
-
-
-def normal_init(stddev: float):
-    """Initializer N(0, stddev^2)."""
-
-    def init(key, shape, dtype=jnp.float32):
-        return stddev * _bucketed(jax.random.normal, key, shape, dtype)
-
-    return init
-
-
-def torch_uniform(scale_dim: int):
-    """PyTorch's default Linear/LSTM init: U(-1/sqrt(fan), 1/sqrt(fan))."""
-    return uniform_init(1.0 / np.sqrt(scale_dim))
 
 
 class Linear(nn.Module):

@@ -14,7 +14,8 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from dtpp_jax.model.kernels import Numerics
-from dtpp_jax.model.layers import add_last, matmul, torch_uniform
+from dtpp_jax.model.initialization import torch_uniform
+from dtpp_jax.model.layers import add_last, matmul
 
 
 class LSTMWeights(nn.Module):
