@@ -1,5 +1,5 @@
 """Lane connectivity of ScenarioNet maps: recorded successor links, or links rebuilt from
-geometry (dtpp_jax.data.paths.geometric_successors) where a map records none, and a measure
+geometry (dtpp_jax.data.polylines.geometric_successors) where a map records none, and a measure
 of how well the rebuilt links match recorded ones.
 
 Native Waymo lanes carry `entry_lanes` / `exit_lanes` (int feature ids); converted Waymo and
@@ -12,7 +12,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from dtpp_jax.data import paths
+from dtpp_jax.data.polylines import geometric_successors
 
 
 def recorded_successors(lane_ids: Sequence[str], exit_lanes: Sequence[Sequence],
@@ -52,7 +52,7 @@ def lane_successors(lane_ids: Sequence[str], features: Sequence[Mapping],
     if has_recorded_links(features):
         return recorded_successors(lane_ids, [f.get("exit_lanes") or [] for f in features],
                                    [f.get("entry_lanes") or [] for f in features]), True
-    return paths.geometric_successors(polylines), False
+    return geometric_successors(polylines), False
 
 
 def link_precision_recall(predicted: Sequence[Sequence[int]],

@@ -38,6 +38,8 @@ from flax import struct
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.data.path_search import SMOOTHING_WINDOW_M, smoothed_lane
+from dtpp_jax.data.polylines import heading_and_curvature, resample_polyline
 from dtpp_jax.geometry import vectors_to_frame, wrap_angle
 from dtpp_jax.sim import drivable_map
 from dtpp_jax.sim.sim_config import VehicleConfig
@@ -463,7 +465,7 @@ def _world_paths(prep, tracks, ego: int, t0: int, pose: np.ndarray, origin: np.n
         if len(xy) == 0:
             continue
         xy = _extend_path(xy, lines, lanes.successors, set(route), cfg.path_samples, spacing)
-        yaw, kappa = paths.heading_and_curvature(xy, spacing)
+        yaw, kappa = heading_and_curvature(xy, spacing)
         out_paths[p, : len(xy)] = np.concatenate([xy, yaw[:, None], kappa[:, None]], axis=1)
         out_valid[p, : len(xy)] = True
     return ref.replace(paths=out_paths, valid=out_valid,
@@ -484,7 +486,7 @@ def _extend_path(xy: np.ndarray, lines: list[np.ndarray], successors: list[list[
         return xy
     lane, segment = found
     pieces = [end[None], lines[lane][segment + 1:]]
-    need = (total - len(xy) + 1) * spacing + paths.SMOOTHING_WINDOW_M
+    need = (total - len(xy) + 1) * spacing + SMOOTHING_WINDOW_M
     reach = float(np.linalg.norm(lines[lane][-1] - end))
     visited = {lane}
     while reach < need:
@@ -496,7 +498,7 @@ def _extend_path(xy: np.ndarray, lines: list[np.ndarray], successors: list[list[
         visited.add(lane)
         pieces.append(lines[lane])
         reach += float(np.sum(np.linalg.norm(np.diff(lines[lane], axis=0), axis=1)))
-    more = paths.smoothed_lane(np.concatenate(pieces), spacing)  # starts at `end`
+    more = smoothed_lane(np.concatenate(pieces), spacing)  # starts at `end`
     return np.concatenate([xy, more[1: total - len(xy) + 1]])
 
 
@@ -545,7 +547,7 @@ def _expert_route(ego_log: np.ndarray, ego_valid: np.ndarray, t0_index: int,
             kept.append(point)
     back = xy[0] - ROUTE_BACK_M * np.array([np.cos(yaw[0]), np.sin(yaw[0])])
     ahead = kept[-1] + ROUTE_AHEAD_M * np.array([np.cos(yaw[-1]), np.sin(yaw[-1])])
-    line = paths.resample_polyline(np.stack([back, *kept, ahead]), cfg.route_spacing_m)
+    line = resample_polyline(np.stack([back, *kept, ahead]), cfg.route_spacing_m)
     cut = max(0, len(line) - cfg.route_points)
     line = line[: cfg.route_points]
     valid = np.arange(cfg.route_points) < len(line)

@@ -7,6 +7,7 @@ import pytest
 
 from shared_data import NUPLAN_DIR, require
 from dtpp_jax.config import PlannerConfig, SceneConfig
+from dtpp_jax.data import path_search, polylines
 from dtpp_jax.data import paths as P
 from dtpp_jax.data.nuplan import load_nuplan_npz
 from dtpp_jax.geometry import wrap_angle
@@ -64,7 +65,7 @@ def test_straight_lane_through_ego():
     path = ref.paths[0][ref.valid[0]]
     np.testing.assert_allclose(path[0, :3], 0.0, atol=1e-6)
     np.testing.assert_allclose(path[:, 1:], 0.0, atol=1e-5)  # y, yaw, curvature
-    assert ref.length_m[0] == pytest.approx(P.MAX_PATH_LENGTH_M, abs=0.11)
+    assert ref.length_m[0] == pytest.approx(path_search.MAX_PATH_LENGTH_M, abs=0.11)
     assert ref.cost[0] == pytest.approx(0.0, abs=1e-6)
 
 
@@ -75,7 +76,7 @@ def test_offset_ego_joins_lane_smoothly():
     path = ref.paths[0][ref.valid[0]].astype(np.float64)
     np.testing.assert_allclose(path[0, :2], ego[:2], atol=1e-5)  # starts at the ego...
     assert abs(wrap_angle(path[0, 2] - ego[2])) < 0.02  # ...along its heading
-    joined = path[:, 0] >= max(P.JOIN_TARGETS_M) + 0.5
+    joined = path[:, 0] >= max(path_search.JOIN_TARGETS_M) + 0.5
     np.testing.assert_allclose(path[joined, 1], 0.0, atol=0.02)  # on the lane after the join
     np.testing.assert_allclose(path[joined, 2], 0.0, atol=0.01)
     assert np.all(np.abs(np.diff(path[:, 2])) < 0.02), "no kink: heading changes smoothly"
@@ -90,7 +91,7 @@ def test_circular_lane_curvature(sign):
     ref = build([lane])
     assert_well_formed(ref)
     path = ref.paths[0][ref.valid[0]].astype(np.float64)
-    inner = slice(int(max(P.JOIN_TARGETS_M) / SPACING) + 20, len(path) - 50)  # past the join
+    inner = slice(int(max(path_search.JOIN_TARGETS_M) / SPACING) + 20, len(path) - 50)  # past the join
     np.testing.assert_allclose(path[inner, 3], sign / radius, rtol=0.05)
     dist = np.linalg.norm(path[:, :2] - np.array([0.0, sign * radius]), axis=1)
     np.testing.assert_allclose(dist, radius, atol=0.05)
@@ -103,7 +104,7 @@ def test_heading_and_curvature_of_circle():
     radius = 12.0
     s = np.arange(0, 30.0, SPACING)
     xy = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], -1)
-    yaw, kappa = P.heading_and_curvature(xy, SPACING)
+    yaw, kappa = polylines.heading_and_curvature(xy, SPACING)
     np.testing.assert_allclose(wrap_angle(yaw[:-1] - (s[:-1] + SPACING / 2) / radius), 0,
                                atol=1e-4)
     np.testing.assert_allclose(kappa, 1.0 / radius, rtol=1e-3)
@@ -111,11 +112,11 @@ def test_heading_and_curvature_of_circle():
 
 def test_resample_and_smooth_keep_lines():
     points = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [3.0, 2.0]])
-    out = P.resample_polyline(points, 0.1)
+    out = polylines.resample_polyline(points, 0.1)
     assert len(out) == int((1 + np.sqrt(8)) / 0.1) + 1
     np.testing.assert_allclose(np.linalg.norm(np.diff(out, axis=0), axis=1), 0.1, atol=1e-9)
     straight = line((2.0, 1.0), (20.0, 7.0), 300)
-    np.testing.assert_allclose(P.smooth_polyline(straight, 31), straight, atol=1e-9)
+    np.testing.assert_allclose(polylines.smooth_polyline(straight, 31), straight, atol=1e-9)
 
 
 def test_world_frame_equivariance():
@@ -165,7 +166,7 @@ def test_fork_gives_two_paths_and_inferred_links_match_given():
     # Without the links each lane stands alone: only the 40 m trunk is reachable.
     alone = build(lanes, successors=[[], [], []])
     assert alone.valid[:, 0].tolist() == [True, False, False]
-    assert alone.length_m[0] < P.MIN_PATH_LENGTH_M
+    assert alone.length_m[0] < path_search.MIN_PATH_LENGTH_M
 
 
 def test_route_preference_at_fork():
@@ -196,7 +197,7 @@ def test_obstacle_moves_path_to_free_lane():
     assert_well_formed(blocked)
     assert blocked.paths[0, 500, 1] == pytest.approx(3.5, abs=0.05)
     assert blocked.paths[1, 500, 1] == pytest.approx(0.0, abs=0.05)
-    assert blocked.cost[1] - blocked.cost[0] > P.OBSTACLE_WEIGHT - 2.0
+    assert blocked.cost[1] - blocked.cost[0] > path_search.OBSTACLE_WEIGHT - 2.0
     # The obstacle term is an indicator: the same cost difference from a second obstacle.
     twice = build([ego_lane, left_lane], obstacles=np.array([[40.0, 0.3], [70.0, 0.0]]))
     np.testing.assert_allclose(twice.cost, blocked.cost, rtol=1e-6)
@@ -218,7 +219,7 @@ def test_successor_loop_terminates():
             for k in range(4)]
     ref = build(ring, successors=[[1], [2], [3], [0]])
     assert_well_formed(ref)
-    assert ref.length_m[0] == pytest.approx(P.MAX_PATH_LENGTH_M, abs=0.2)
+    assert ref.length_m[0] == pytest.approx(path_search.MAX_PATH_LENGTH_M, abs=0.2)
 
 
 @pytest.mark.parametrize("case", ["no_lanes", "far", "backwards", "degenerate"])
@@ -235,7 +236,7 @@ def test_fallback_straight_path(case):
     offsets = (path[:, :2] - ego[:2]) @ np.array([-direction[1], direction[0]])
     np.testing.assert_allclose(offsets, 0.0, atol=1e-3)
     np.testing.assert_allclose(path[:, 2], ego[2], atol=1e-4)
-    assert ref.length_m[0] == pytest.approx(P.MAX_PATH_LENGTH_M, abs=0.11)
+    assert ref.length_m[0] == pytest.approx(path_search.MAX_PATH_LENGTH_M, abs=0.11)
 
 
 def test_route_far_away_falls_back_to_any_lane():
@@ -253,12 +254,12 @@ def test_geometric_successors():
     c = arc((10.0, 20.0), 20.0, -np.pi / 2, 0.0)  # left turn from a's end
     d = line((10.0, 0.0), (10.0, -10.0))  # starts at a's end at 90 degrees
     e = line((30.0, 0.0), (40.0, 0.0))  # too far
-    assert P.geometric_successors([a, b, c, d, e]) == [[1, 2], [], [], [], []]
-    assert P.geometric_successors([a, b], max_gap=0.4) == [[], []]
-    assert P.geometric_successors([a, d], max_heading_diff=np.pi / 2 + 0.01) == [[1], []]
-    assert P.geometric_successors([a, a.copy()]) == [[], []]  # no self / copy links
-    assert P.geometric_successors([]) == []
-    assert P.geometric_successors([np.zeros((1, 2)), a]) == [[], []]
+    assert polylines.geometric_successors([a, b, c, d, e]) == [[1, 2], [], [], [], []]
+    assert polylines.geometric_successors([a, b], max_gap=0.4) == [[], []]
+    assert polylines.geometric_successors([a, d], max_heading_diff=np.pi / 2 + 0.01) == [[1], []]
+    assert polylines.geometric_successors([a, a.copy()]) == [[], []]  # no self / copy links
+    assert polylines.geometric_successors([]) == []
+    assert polylines.geometric_successors([np.zeros((1, 2)), a]) == [[], []]
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -331,7 +332,7 @@ def test_nuplan_paths_start_at_ego_and_loader_fills_scene(nuplan_records):
     scene = record.sample.scene
     assert scene.paths_valid[0, 0] and scene.paths.shape == (3, 1500, 4)
     np.testing.assert_allclose(scene.paths[scene.paths_valid[:, 0], 0, :2], 0.0, atol=1e-5)
-    assert scene.paths_valid[0].sum() * SPACING >= P.MIN_PATH_LENGTH_M
+    assert scene.paths_valid[0].sum() * SPACING >= path_search.MIN_PATH_LENGTH_M
 
 
 def test_nuplan_without_route_or_lanes(nuplan_records):
@@ -385,7 +386,7 @@ def test_route_first_ranks_the_path_along_the_route_lanes_first():
     assert abs(end(plain, 0)[1]) < 1.0 and end(ranked, 0)[1] > 50.0
     # The straight path stays as an alternative, at most the full off-route weight dearer.
     assert abs(end(ranked, 1)[1]) < 1.0
-    assert 0.0 < ranked.cost[1] - plain.cost[0] <= P.OFF_ROUTE_WEIGHT + 1e-4
+    assert 0.0 < ranked.cost[1] - plain.cost[0] <= path_search.OFF_ROUTE_WEIGHT + 1e-4
     # Without route lanes the option changes nothing.
     np.testing.assert_array_equal(build(lanes, successors, None, ego=ego, route_first=True).paths,
                                   build(lanes, successors, None, ego=ego).paths)
@@ -393,7 +394,8 @@ def test_route_first_ranks_the_path_along_the_route_lanes_first():
 
 def test_off_route_metres_count_from_the_first_lane_off_the_route():
     lengths = np.array([50.0, 30.0, 40.0, 200.0])
-    assert P._off_route_m([0, 1, 2], 20.0, lengths, {0, 1, 2}) == 0.0
-    assert P._off_route_m([0, 1, 2], 20.0, lengths, {0, 1}) == pytest.approx(40.0)  # 50 .. 90
-    assert P._off_route_m([0, 3], 20.0, lengths, {0}) == pytest.approx(P.MAX_PATH_LENGTH_M - 20)
-    assert P._off_route_m([0], 20.0, lengths, set()) == pytest.approx(20.0)
+    assert path_search.off_route_m([0, 1, 2], 20.0, lengths, {0, 1, 2}) == 0.0
+    assert path_search.off_route_m([0, 1, 2], 20.0, lengths, {0, 1}) == pytest.approx(40.0)  # 50 .. 90
+    assert path_search.off_route_m([0, 3], 20.0, lengths, {0}) == pytest.approx(
+        path_search.MAX_PATH_LENGTH_M - 20)
+    assert path_search.off_route_m([0], 20.0, lengths, set()) == pytest.approx(20.0)

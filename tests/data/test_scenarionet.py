@@ -8,8 +8,9 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
-from dtpp_jax.data import connectivity, paths, safe_pickle
+from dtpp_jax.data import connectivity, safe_pickle
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.data.polylines import geometric_successors
 
 CFG = SceneConfig()
 REAR = sn.REAR_AXLE_OFFSET_M
@@ -451,7 +452,7 @@ def test_geometric_connectivity_recovers_native_links():
         prep = sn.prepare_scenario(safe_pickle.load(require(root / name)), source=name)
         assert prep.lanes.recorded_connectivity
         truth = prep.lanes.successors
-        rebuilt = paths.geometric_successors(prep.lanes.polylines)
+        rebuilt = geometric_successors(prep.lanes.polylines)
         score = connectivity.link_precision_recall(rebuilt, truth)
         print(f"{name}: geometric successors precision {score['precision']:.3f} recall "
               f"{score['recall']:.3f} ({score['true_positive']:.0f} of {score['truth']:.0f} "

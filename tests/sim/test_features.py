@@ -8,6 +8,7 @@ import pytest
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.data.polylines import heading_and_curvature, resample_polyline
 from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim import features as F
@@ -272,8 +273,8 @@ def _looping_path():
               np.linspace((60.0, 16.0), (-10.0, 16.0), 100),
               arc(-10.0, 8.2, 7.8, np.pi / 2, 1.5 * np.pi),
               np.linspace((-10.0, 0.4), (100.0, 0.4), 100)]
-    xy = sn.paths.resample_polyline(np.concatenate(pieces), 0.1)
-    yaw, kappa = sn.paths.heading_and_curvature(xy, 0.1)
+    xy = resample_polyline(np.concatenate(pieces), 0.1)
+    yaw, kappa = heading_and_curvature(xy, 0.1)
     paths = np.zeros((1, 4000, 4), np.float32)
     paths[0, :len(xy)] = np.concatenate([xy, yaw[:, None], kappa[:, None]], -1)
     return paths, np.arange(4000)[None] < len(xy)
