@@ -6,7 +6,7 @@ ScenarioNet dicts.
 Feather / Parquet are read with pyarrow (the optional extra `av2`), the map JSON with the
 standard library. The `av2` package itself is not used: it requires torch, opencv, kornia,
 numba and polars, far too heavy for a reader of three tables. Conventions of the result
-(the layout of /work/shared/data/MANIFEST.md, normalised as scenarionet.normalise_scenario
+(the layout of /work/shared/data/MANIFEST.md, normalised as scenario_format.normalise_scenario
 returns it; city frame, m, s, rad):
 
 - Forecasting (`scenario_<id>.parquet`): the 110 steps at 10 Hz; position, heading, velocity
@@ -22,7 +22,7 @@ returns it; city frame, m, s, rad):
   the ego's size.
 - The recorded ego is the SDC: track `AV` (forecasting) or `ego` (poses). Its pose origin
   is the rear axle (Argoverse 2's ego-vehicle frame), so its track position is moved
-  scenarionet.REAR_AXLE_OFFSET_M forward along the heading to the box centre; the planner's
+  scenario_format.REAR_AXLE_OFFSET_M forward along the heading to the box centre; the planner's
   rear axle then is Argoverse 2's ego origin.
 - Types (CATEGORY_TYPES): vehicles -> VEHICLE, pedestrians -> PEDESTRIAN, (motor)cyclists,
   bicycles, motorcycles, wheeled devices -> CYCLIST, cones -> TRAFFIC_CONE, barrels and
@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpp_jax.data import boundaries
-from dtpp_jax.data.scenarionet import REAR_AXLE_OFFSET_M, ScenarioFormatError, normalise_scenario
+from dtpp_jax.data.scenario_format import REAR_AXLE_OFFSET_M, ScenarioFormatError, normalise_scenario
 from dtpp_jax.geometry import wrap_angle
 
 EGO_SIZE = (4.877, 2.0)  # m, the scenario-mining EGO_VEHICLE cuboid's length, width

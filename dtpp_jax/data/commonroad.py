@@ -5,7 +5,7 @@
 The XML is read by dtpp_jax.data.commonroad_xml (standard library only: commonroad-io cannot
 be installed beside orbax-checkpoint, and does not read the 2017a/2018a layouts). Conventions
 of the result (the layout of /work/shared/data/MANIFEST.md, normalised as
-scenarionet.normalise_scenario returns it):
+scenario_format.normalise_scenario returns it):
 
 - Time: one 10 Hz grid (`metadata['ts']` = 0, 0.1, ... s) from the earliest to the latest
   state in the file. File times are seconds (2017a/2018a) or step indices x timeStepSize
@@ -58,7 +58,7 @@ import numpy as np
 
 from dtpp_jax.data import boundaries
 from dtpp_jax.data.commonroad_xml import CommonRoadFormatError, Document, parse
-from dtpp_jax.data.scenarionet import DRIVABLE_LANE_TYPES, normalise_scenario
+from dtpp_jax.data.scenario_format import DRIVABLE_LANE_TYPES, normalise_scenario
 from dtpp_jax.geometry import wrap_angle
 
 GRID_DT = 0.1  # s

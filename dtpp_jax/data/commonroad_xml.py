@@ -30,7 +30,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from dtpp_jax.data.scenarionet import ScenarioFormatError
+from dtpp_jax.data.scenario_format import ScenarioFormatError
 
 LANELET_LINKS = ("predecessor", "successor", "adjacentLeft", "adjacentRight")
 

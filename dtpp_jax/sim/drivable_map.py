@@ -33,7 +33,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from dtpp_jax.data.scenarionet import dedupe_mask
+from dtpp_jax.data.scenario_arrays import dedupe_mask
 
 DEFAULT_HALF_WIDTH_M = 1.75
 MIN_HALF_WIDTH_M = 0.5  # known half widths are clipped to [MIN, MAX]: below is a glitch,
@@ -54,7 +54,7 @@ def lane_half_widths(feature: Mapping, polyline: np.ndarray, *, where: str = "la
     Args:
       feature: the lane's map feature (normalised: `polyline` (N_raw, 2) float64).
       polyline: (N, 2) the lane's centreline with consecutive duplicates dropped (as
-        dtpp_jax.data.scenarionet._dedupe makes it from feature['polyline']).
+        dtpp_jax.data.scenario_arrays.dedupe makes it from feature['polyline']).
       where: names the feature in errors.
     Returns (half, known); unknown points hold DEFAULT_HALF_WIDTH_M.
     Raises ValueError naming `where` and the key for a malformed `width`, `lane_width_m` or

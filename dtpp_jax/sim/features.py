@@ -31,13 +31,13 @@ import jax.numpy as jnp
 from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
-from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.data import scenario_format, scene_features
 from dtpp_jax.geometry import (FAR_DISTANCE_M, FAR_SQUARED_DISTANCE_M2, points_to_frame,
                                vectors_to_frame, wrap_angle)
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim.world import SimScenario
 
-MAP_RADIUS_M = sn.MAP_RADIUS_M
+MAP_RADIUS_M = scene_features.MAP_RADIUS_M
 MISALIGNED_PENALTY_M = 1e4  # path samples heading away from the ego lose to aligned ones
 RUN_SPARE = 8  # extra lane candidates whose runs are checked (see _lane_rows)
 CUT_BACK_SAMPLES = 50  # the re-cut may move back 5 m (the ego drifts back onto its path) ...
@@ -85,7 +85,7 @@ def ego_history_row(x, y, heading, v, accel, yaw_rate):
 
 def scene_at(world: SimScenario, step, ego_history, objects: ObjectWindow | None = None, *,
              scene_cfg: SceneConfig = SceneConfig(), planner_cfg: PlannerConfig = PlannerConfig(),
-             rear_axle_offset_m: float = sn.REAR_AXLE_OFFSET_M, path_cut=None) -> Scene:
+             rear_axle_offset_m: float = scenario_format.REAR_AXLE_OFFSET_M, path_cut=None) -> Scene:
     """The planner's Scene at simulation step `step` (module docstring for every rule).
 
     Args:
@@ -338,7 +338,8 @@ def _speed_limit(world: SimScenario, rows, chosen, pose, rear_axle_offset_m: flo
     distance = jnp.sqrt(_squared_distance(lanes[..., :2], centre))
     turn = jnp.abs(wrap_angle(lanes[..., 2] - pose[2]))
     match = (world.lanes_valid[rows] & chosen[:, None]
-             & (distance <= sn.ROUTE_MATCH_DISTANCE_M) & (turn <= sn.ROUTE_MATCH_HEADING_RAD))
+             & (distance <= scene_features.ROUTE_MATCH_DISTANCE_M)
+             & (turn <= scene_features.ROUTE_MATCH_HEADING_RAD))
     on_route = match & world.lane_on_route[rows][:, None]
     nearest = jnp.min(jnp.where(match, distance, FAR_DISTANCE_M), axis=1)  # (count,)
     nearest_route = jnp.min(jnp.where(on_route, distance, FAR_DISTANCE_M), axis=1)

@@ -44,7 +44,7 @@ import numpy as np
 from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
-from dtpp_jax.data import scenarionet as sn
+from dtpp_jax.data import scene_features
 from dtpp_jax.geometry import (FAR_DISTANCE_M, FAR_SQUARED_DISTANCE_M2, poses_from_frame,
                                poses_to_frame, wrap_angle)
 from dtpp_jax.planner.interface import PlannerInput
@@ -424,8 +424,8 @@ def ego_speed_limits(world: SimScenario, rows, ego_rows, *, sim_cfg: SimConfig =
     distance = jnp.hypot(lanes[None, ..., 0] - centre[:, None, None, 0],
                          lanes[None, ..., 1] - centre[:, None, None, 1])  # (T, K, Q)
     turn = jnp.abs(wrap_angle(lanes[None, ..., 2] - ego_rows[:, None, None, 2]))
-    match = valid[None] & (distance <= sn.ROUTE_MATCH_DISTANCE_M) & (
-        turn <= sn.ROUTE_MATCH_HEADING_RAD)
+    match = valid[None] & (distance <= scene_features.ROUTE_MATCH_DISTANCE_M) & (
+        turn <= scene_features.ROUTE_MATCH_HEADING_RAD)
     nearest = jnp.min(jnp.where(match, distance, FAR_DISTANCE_M), axis=-1)  # (T, K)
     lane = jnp.maximum(rows, 0)[jnp.argmin(nearest, axis=-1)]  # (T,)
     limits, limits_known = connector_speed_limits(

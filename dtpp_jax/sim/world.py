@@ -37,6 +37,7 @@ from flax import struct
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
 from dtpp_jax.data import paths
+from dtpp_jax.data import scenario_arrays, scenario_format, scene_features
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.data.path_search import SMOOTHING_WINDOW_M, smoothed_lane
 from dtpp_jax.data.polylines import heading_and_curvature, resample_polyline
@@ -192,7 +193,7 @@ def sim_scenario_from_scenarionet(scenario: Mapping | sn.PreparedScenario, *, nu
                                   cfg: WorldConfig = WorldConfig(),
                                   scene_cfg: SceneConfig = SceneConfig(),
                                   planner_cfg: PlannerConfig = PlannerConfig(),
-                                  rear_axle_offset_m: float = sn.REAR_AXLE_OFFSET_M,
+                                  rear_axle_offset_m: float = scenario_format.REAR_AXLE_OFFSET_M,
                                   source: str = "scenario") -> SimScenario:
     """A SimScenario of `num_steps` simulation steps after t0 (module docstring for rules).
 
@@ -223,11 +224,11 @@ def sim_scenario_from_scenarionet(scenario: Mapping | sn.PreparedScenario, *, nu
         raise ValueError(f"{prep.source}: ego {ego_id!r} is not observed at step t0={t0}")
     pre = scene_cfg.history_steps
     steps = np.arange(t0 - pre, t0 + num_steps + 1)  # log step of every world step
-    rear = sn._rear_axle(tracks.xy[ego], tracks.heading[ego], rear_axle_offset_m)  # map frame
+    rear = scene_features.rear_axle(tracks.xy[ego], tracks.heading[ego], rear_axle_offset_m)  # map frame
     origin = np.round(rear[t0])
     ego_part = _ego_log(tracks, ego, rear, origin, steps)
     driven = rear[steps[(steps >= t0) & ego_part["ego_valid"]]]  # from t0 on, map frame
-    route_lanes = sn._route_lanes(prep.lanes, tracks, ego, t0, np.arange(
+    route_lanes = scene_features.route_lanes(prep.lanes, tracks, ego, t0, np.arange(
         t0 + 1, t0 + 1 + num_steps + cfg.route_lookahead_steps))
     objects, object_cut = _objects(tracks, ego, steps, origin, cfg)
     lanes, lane_cuts = _lanes(prep.lanes, steps, origin, driven, route_lanes, cfg,
@@ -303,7 +304,7 @@ def _objects(tracks, ego: int, steps: np.ndarray, origin: np.ndarray, cfg: World
     """Object fields of SimScenario and the count dropped by cfg.max_objects."""
     idx, inside = _log_index(steps, tracks.valid.shape[1])
     kinds = tracks.kinds
-    rows = np.flatnonzero((kinds >= 0) | (kinds == sn._STATIC_KIND))
+    rows = np.flatnonzero((kinds >= 0) | (kinds == scenario_arrays.STATIC_KIND))
     rows = rows[rows != ego]
     valid = tracks.valid[rows][:, idx] & inside[None]
     both = valid & tracks.valid[ego, idx][None]
@@ -321,7 +322,7 @@ def _objects(tracks, ego: int, steps: np.ndarray, origin: np.ndarray, cfg: World
     n = cfg.max_objects
     return {"objects": _pad(states, n), "objects_valid": _pad(valid, n),
             "object_types": _pad(types, n),
-            "objects_static": _pad(kinds[rows] == sn._STATIC_KIND, n),
+            "objects_static": _pad(kinds[rows] == scenario_arrays.STATIC_KIND, n),
             "objects_present": _pad(np.ones(len(rows), bool), n),
             "object_track": _pad(rows.astype(np.int32), n, NO_LANE)}, cut
 
@@ -360,10 +361,10 @@ def _lanes(lanes, steps: np.ndarray, origin: np.ndarray, driven: np.ndarray,
             if feature is not None else _unknown_widths(len(xy)))
         if len(xy) > q:
             half, known = _resampled_widths(xy, half, known, q)
-            xy, heading = sn._resample(xy, q)  # by arc length, ends kept
+            xy, heading = scene_features.resample(xy, q)  # by arc length, ends kept
             resampled += 1
         else:
-            heading = sn._segment_headings(xy)
+            heading = scenario_arrays.segment_headings(xy)
         out["lane_half_widths"][r, : len(xy)] = half
         out["lane_half_width_known"][r, : len(xy)] = known
         out["lanes"][r, : len(xy)] = np.concatenate([xy, heading[:, None]], axis=1)
@@ -390,7 +391,7 @@ def _unknown_widths(count: int) -> tuple[np.ndarray, np.ndarray]:
 def _resampled_widths(xy: np.ndarray, half: np.ndarray, known: np.ndarray, count: int
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Half widths (count,) and known mask (count,) at the arc-length samples of
-    sn._resample(xy, count): known where the nearer source point is, its width then
+    scene_features.resample(xy, count): known where the nearer source point is, its width then
     interpolated between known source points only (the default never blends in)."""
     along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     targets = np.linspace(0.0, along[-1], count)
@@ -421,10 +422,10 @@ def _crosswalks(polygons: list[np.ndarray], origin: np.ndarray, driven: np.ndarr
     qc = scene_cfg.crosswalk_points
     outlines, distance = [], []
     for polygon in polygons:
-        ring = sn._dedupe(np.concatenate([polygon, polygon[:1]]))
+        ring = scenario_arrays.dedupe(np.concatenate([polygon, polygon[:1]]))
         if len(ring) < 2:
             continue
-        xy, heading = sn._resample(ring - origin, qc)
+        xy, heading = scene_features.resample(ring - origin, qc)
         outlines.append(np.concatenate([xy, heading[:, None]], axis=1))
         distance.append(_min_distance(xy + origin, driven).min())
     keep, cut = _keep_nearest(np.asarray(distance), cfg.map_radius_m, cfg.max_crosswalks)
@@ -448,11 +449,11 @@ def _world_paths(prep, tracks, ego: int, t0: int, pose: np.ndarray, origin: np.n
     lines = [p - origin for p in lanes.polylines]
     nearest = (np.minimum.reduceat(np.linalg.norm(lanes.points - origin - pose[:2], axis=1),
                                    lanes.starts) if lines else np.zeros((0,)))
-    keep = np.flatnonzero(nearest <= sn.PATH_LANE_RADIUS_M)
+    keep = np.flatnonzero(nearest <= scene_features.PATH_LANE_RADIUS_M)
     index = {int(k): i for i, k in enumerate(keep)}
     successors = [[index[j] for j in lanes.successors[k] if j in index] for k in keep]
     route_local = [index[k] for k in route if k in index] or None
-    obstacles = sn._obstacles(tracks, ego, t0, sn._Frame(origin=origin, yaw=0.0))
+    obstacles = scene_features.obstacles(tracks, ego, t0, scene_features.EgoFrame(origin=origin, yaw=0.0))
     long_cfg = dataclasses.replace(scene_cfg, path_samples=cfg.path_samples)
     ref = paths.build_paths_from_polylines(
         [lines[k] for k in keep], successors, route_local, pose, obstacles,

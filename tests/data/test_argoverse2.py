@@ -9,6 +9,7 @@ pytest.importorskip("pyarrow", reason="the av2 extra (pyarrow) is not installed"
 
 from dtpp_jax.data import argoverse2 as av2
 from dtpp_jax.data import boundaries
+from dtpp_jax.data import scenario_format
 from dtpp_jax.data import scenarionet as sn
 from tests.shared_data import DATA, require
 
@@ -82,7 +83,7 @@ def test_sensor_ego_is_the_sdc_at_the_recorded_poses():
     rows = [row[t] for t in stamps]
     expected = np.stack([np.asarray(poses["tx_m"])[rows], np.asarray(poses["ty_m"])[rows]], 1)
     state = scenario["tracks"]["ego"]["state"]
-    rear = state["position"] - sn.REAR_AXLE_OFFSET_M * np.stack(
+    rear = state["position"] - scenario_format.REAR_AXLE_OFFSET_M * np.stack(
         [np.cos(state["heading"]), np.sin(state["heading"])], 1)
     np.testing.assert_allclose(rear, expected, atol=1e-6)
     assert np.allclose(np.diff(scenario["metadata"]["ts"]), 0.1, atol=0.005)

@@ -9,11 +9,12 @@ import pytest
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import connectivity, safe_pickle
+from dtpp_jax.data import scenario_arrays, scenario_format, scene_features
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.data.polylines import geometric_successors
 
 CFG = SceneConfig()
-REAR = sn.REAR_AXLE_OFFSET_M
+REAR = scenario_format.REAR_AXLE_OFFSET_M
 NATIVE = ("sd_waymo_2a1e44d405a6833f.pkl", "sd_waymo_8a346109094cd5aa.pkl",
           "sd_waymo_c403d5992cab9e0.pkl")
 LIGHTS_19 = "sd_waymo_238786b3cccc4a0e.pkl"
@@ -129,7 +130,7 @@ def test_lanes_cut_to_radius_and_resampled_by_arc_length(synthetic_sample):
     rows = scene.lanes_valid[:, 0]
     assert rows.sum() == 4  # lane_a, left, opposite, lane_b; the bike lane is not drivable
     lanes = scene.lanes[rows]
-    assert np.all(np.linalg.norm(lanes[..., :2], axis=-1) <= sn.MAP_RADIUS_M + 1e-3)
+    assert np.all(np.linalg.norm(lanes[..., :2], axis=-1) <= scene_features.MAP_RADIUS_M + 1e-3)
     spacing = np.linalg.norm(np.diff(lanes[..., :2], axis=1), axis=-1)
     np.testing.assert_allclose(spacing, spacing[:, :1] * np.ones_like(spacing), rtol=1e-3)
     nearest = np.linalg.norm(lanes[..., :2], axis=-1).min(axis=1)
@@ -156,7 +157,7 @@ def test_route_crosswalk_speed_limit_and_paths(synthetic_sample):
     along = 60 - 20 + REAR
     assert np.all(np.abs(cross[0, :, 0] - along) <= 2 + 1e-3)
     assert np.all(np.abs(cross[0, :, 1]) <= 8 + 1e-3)
-    np.testing.assert_allclose(scene.speed_limit, 30 * sn.MPH, rtol=1e-6)
+    np.testing.assert_allclose(scene.speed_limit, 30 * scenario_arrays.MPH, rtol=1e-6)
     assert scene.paths_valid[0].sum() >= 600
     first = scene.paths[0, :600]
     assert np.abs(first[:, 1]).max() < 0.5 and np.abs(first[:, 2]).max() < 0.05
@@ -248,8 +249,8 @@ BROKEN = {
 @pytest.mark.parametrize("name", list(BROKEN))
 def test_schema_violations_name_the_key(name):
     change, message = BROKEN[name]
-    with pytest.raises(sn.ScenarioFormatError, match=message) as err:
-        sn.normalise_scenario(_broken(change), source="bad.pkl")
+    with pytest.raises(scenario_format.ScenarioFormatError, match=message) as err:
+        scenario_format.normalise_scenario(_broken(change), source="bad.pkl")
     assert "bad.pkl" in str(err.value)
 
 
@@ -258,7 +259,7 @@ def test_nan_at_invalid_steps_is_dropped():
         state = sd["tracks"]["a21"]["state"]  # observed only after step 30
         state["position"][:10] = np.nan
         state["velocity"][:10] = np.inf
-    sd = sn.normalise_scenario(_broken(hide))
+    sd = scenario_format.normalise_scenario(_broken(hide))
     assert np.all(sd["tracks"]["a21"]["state"]["position"][:10] == 0)
     (sample,) = sn.scenario_samples(sd, start_index=40, min_future_steps=50, build_paths=False)
     sample.validate()
@@ -365,7 +366,7 @@ def test_real_agents_are_the_nearest_present_ones(real_samples, name):
         present = sorted(
             np.linalg.norm(np.asarray(tr["state"]["position"], np.float64)[t0, :2] - rear0)
             for tid, tr in tracks.items()
-            if tid != window.ego_id and tr["type"] in sn.AGENT_TYPES
+            if tid != window.ego_id and tr["type"] in scenario_arrays.AGENT_TYPES
             and np.asarray(tr["state"]["valid"]).reshape(-1)[t0] > 0)[:20]
         scene = sample.scene
         got = np.linalg.norm(scene.agents_past[scene.agents_valid, -1, :2], axis=-1)
@@ -392,9 +393,9 @@ def test_real_masks_consistent_and_map_within_radius(real_samples, name):
             assert np.all(np.diff(rows.astype(int)) <= 0)  # valid rows first
             assert np.all(pts[~rows] == 0)
         lane_pts = s.lanes[s.lanes_valid[:, 0], :, :2]
-        assert np.all(np.linalg.norm(lane_pts, axis=-1) <= sn.MAP_RADIUS_M + 1e-3)
+        assert np.all(np.linalg.norm(lane_pts, axis=-1) <= scene_features.MAP_RADIUS_M + 1e-3)
         route_pts = s.route_lanes[s.route_lanes_valid[:, 0], :, :2]
-        assert np.all(np.linalg.norm(route_pts, axis=-1) <= sn.MAP_RADIUS_M + 1e-3)
+        assert np.all(np.linalg.norm(route_pts, axis=-1) <= scene_features.MAP_RADIUS_M + 1e-3)
         np.testing.assert_array_equal(s.lanes[..., 3:].sum(-1), s.lanes_valid.astype(float))
         assert s.lanes_valid[:, 0].sum() > 0
         spacing = np.linalg.norm(np.diff(lane_pts, axis=1), axis=-1)
@@ -404,7 +405,7 @@ def test_real_masks_consistent_and_map_within_radius(real_samples, name):
 
 def test_nuscenes_speed_limit_placeholder_ignored_waymo_read(real_samples):
     native = real_samples["waymo/" + NATIVE[0]][2][0]
-    np.testing.assert_allclose(native.scene.speed_limit, 35 * sn.MPH, rtol=1e-5)
+    np.testing.assert_allclose(native.scene.speed_limit, 35 * scenario_arrays.MPH, rtol=1e-5)
     nuscenes = real_samples["nuscenes/sd_nuscenes_scene-0103.pkl"][2][0]
     assert nuscenes.scene.speed_limit == 15.0
 
@@ -419,8 +420,8 @@ def test_traffic_lights_carried():
               "LANE_STATE_ARROW_STOP": 2, "LANE_STATE_CAUTION": 1}
     expected = {str(l["lane"]): column.get(l["state"]["object_state"][t0], 3)
                 for l in lights.values()}
-    for lane_types, count in ((sn.DRIVABLE_LANE_TYPES, 16),
-                              (sn.DRIVABLE_LANE_TYPES + ("LANE_BIKE_LANE",), 19)):
+    for lane_types, count in ((scenario_format.DRIVABLE_LANE_TYPES, 16),
+                              (scenario_format.DRIVABLE_LANE_TYPES + ("LANE_BIKE_LANE",), 19)):
         prep = sn.prepare_scenario(raw, lane_types=lane_types)
         got = {lane: int(prep.lanes.light_at[k, t0]) for k, lane in enumerate(prep.lanes.ids)
                if prep.lanes.light_at[k, t0] != 3}

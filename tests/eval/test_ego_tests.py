@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from dtpp_jax.config import SceneConfig
+from dtpp_jax.data import scenario_format
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.eval import ego_tests as E
 from dtpp_jax.sim import world as W
@@ -74,7 +75,7 @@ def test_world_is_in_the_chosen_vehicles_frame_with_the_sdc_as_an_object(road):
     world = W.sim_scenario_from_scenarionet(road, num_steps=test.steps, t0=test.t0,
                                             ego_id="late")
     k = road.tracks.ids.index("late")
-    rear = road.tracks.xy[k, test.t0] - sn.REAR_AXLE_OFFSET_M * np.array([1.0, 0.0])
+    rear = road.tracks.xy[k, test.t0] - scenario_format.REAR_AXLE_OFFSET_M * np.array([1.0, 0.0])
     np.testing.assert_allclose(np.asarray(world.ego_log)[H, :2] + world.origin, rear, atol=1e-3)
     assert np.asarray(world.ego_valid)[1:H + 1].all()  # the full 2 s history: t0 - 20 .. t0
     sdc = road.tracks.ids.index("ego")

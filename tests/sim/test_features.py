@@ -7,6 +7,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
+from dtpp_jax.data import scenario_arrays, scene_features
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.data.polylines import heading_and_curvature, resample_polyline
 from dtpp_jax.geometry import wrap_angle
@@ -221,7 +222,7 @@ SPEED_EXPECTED = 8.0  # test_world's synthetic ego speed
 def test_speed_limit_and_lights_follow_the_ego(synthetic_world):
     world = synthetic_world
     on_main = _np(scene_jit(world, jnp.int32(0)))
-    np.testing.assert_allclose(on_main.speed_limit, 25 * sn.MPH, rtol=1e-6)
+    np.testing.assert_allclose(on_main.speed_limit, 25 * scenario_arrays.MPH, rtol=1e-6)
     # 'next' (no limit recorded, red light) lies ahead: its lane rows carry red.
     red = on_main.lanes_valid[:, 0] & (on_main.lanes[:, 0, 5] == 1.0)
     assert red.sum() == 1
@@ -256,7 +257,7 @@ def test_nearest_k_orders_and_pads():
 def test_resample_run_matches_host_resampling():
     rng = np.random.default_rng(1)
     points = np.cumsum(rng.uniform(0.2, 2.0, (40, 2)), axis=0)
-    want_xy, want_heading = sn._resample(points[7:31], 50)
+    want_xy, want_heading = scene_features.resample(points[7:31], 50)
     xy, heading = F._resample_run(jnp.asarray(points, jnp.float32), 7, 31, 50)
     np.testing.assert_allclose(np.asarray(xy), want_xy, atol=1e-4)
     np.testing.assert_allclose(np.asarray(heading), want_heading, atol=1e-5)

@@ -6,6 +6,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
+from dtpp_jax.data import scenario_arrays, scenario_format
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import world as W
 
@@ -74,7 +75,7 @@ def synthetic_world():
 
 def test_time_axis_frame_and_ego_log(synthetic_world):
     world = synthetic_world
-    rear = BASE - sn.REAR_AXLE_OFFSET_M * AHEAD + (SPEED * 2.0) * AHEAD  # rear axle at t0
+    rear = BASE - scenario_format.REAR_AXLE_OFFSET_M * AHEAD + (SPEED * 2.0) * AHEAD  # rear axle at t0
     np.testing.assert_array_equal(world.origin, np.round(rear))
     assert int(world.t0_index) == H and int(world.history_available) == 20
     assert world.ego_log.shape == (H + 1 + 60, 7)
@@ -83,7 +84,7 @@ def test_time_axis_frame_and_ego_log(synthetic_world):
     np.testing.assert_allclose(world.ego_log[H, :2], rear - world.origin, atol=1e-4)
     np.testing.assert_allclose(world.ego_log[H, 2:5], [YAW, SPEED, 0.0], atol=1e-5)
     np.testing.assert_allclose(world.ego_center[H + 10, :2] - world.ego_log[H + 10, :2],
-                               sn.REAR_AXLE_OFFSET_M * AHEAD, atol=1e-4)
+                               scenario_format.REAR_AXLE_OFFSET_M * AHEAD, atol=1e-4)
     assert np.all(world.ego_log[0] == 0.0)
     # A log shorter than the window: the steps past its end are invalid.
     short = W.sim_scenario_from_scenarionet(synthetic_scenario(steps=50), num_steps=60, t0=20)
@@ -115,7 +116,7 @@ def test_lanes_lights_successors_route(synthetic_world):
     np.testing.assert_allclose(world.lanes[main, :321, 2], YAW, atol=1e-5)
     np.testing.assert_array_equal(world.lane_successors[main, :1], [nxt])
     assert world.lane_on_route[main] and world.lane_on_route[nxt] and not world.lane_on_route[2]
-    np.testing.assert_allclose(world.lane_speed_limit[main], 25.0 * sn.MPH, rtol=1e-6)
+    np.testing.assert_allclose(world.lane_speed_limit[main], 25.0 * scenario_arrays.MPH, rtol=1e-6)
     assert world.lane_speed_limit_valid[main] and not world.lane_speed_limit_valid[nxt]
     # Red on 'next' at every real step, unknown elsewhere and outside the log.
     np.testing.assert_array_equal(world.lane_lights[nxt, 1:, 2], True)
