@@ -39,7 +39,7 @@ from dtpp_jax.config import Config
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.eval import ego_tests, statistics
 from dtpp_jax.eval.planners import PLANNERS, make_planner
-from dtpp_jax.sim import agent_paths, rollout, world as world_lib
+from dtpp_jax.sim import agent_paths, rollout, world as world_lib, world_builder
 from dtpp_jax.sim.metrics import METRICS
 from dtpp_jax.sim.sim_config import SimConfig
 from train.allocator import use_tcmalloc
@@ -158,7 +158,7 @@ def load_listed(list_file: str | Path, data_dir: str | Path, *, cfg: Config,
 
 
 def _entry(prep, test: ego_tests.EgoTest, cfg: Config, world_cfg) -> Entry:
-    world = world_lib.sim_scenario_from_scenarionet(
+    world = world_builder.sim_scenario_from_scenarionet(
         prep, num_steps=test.steps, t0=test.t0, ego_id=test.ego_id, cfg=world_cfg,
         scene_cfg=cfg.scene, planner_cfg=cfg.planner, source=test.file)
     if not np.asarray(world.lane_on_route).any():

@@ -179,3 +179,9 @@ def successors_of(lines: list[np.ndarray], max_gap: float = SUCCESSOR_MAX_GAP_M,
                     b[(turn <= max_heading_diff) & (a != b)]):
         successors[ids[i]].append(int(ids[j]))
     return successors
+
+
+def turn_between(line: np.ndarray, following: np.ndarray) -> float:
+    """Heading change (rad) from the end of `line` to the start of `following`."""
+    a, b = line[-1] - line[-2], following[1] - following[0]
+    return float(wrap_angle(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))

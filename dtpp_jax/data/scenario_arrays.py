@@ -21,7 +21,7 @@ _TRAFFIC_LIGHT_COLUMN = {  # -> index in [green, yellow, red, unknown]
     "LANE_STATE_CAUTION": 1, "LANE_STATE_ARROW_CAUTION": 1, "LANE_STATE_FLASHING_CAUTION": 1,
     "LANE_STATE_STOP": 2, "LANE_STATE_ARROW_STOP": 2, "LANE_STATE_FLASHING_STOP": 2,
 }
-_UNKNOWN_LIGHT = 3
+UNKNOWN_LIGHT = 3  # column of "unknown" in [green, yellow, red, unknown]
 MPH = 0.44704  # m/s
 KMH = 1.0 / 3.6  # m/s
 
@@ -163,7 +163,7 @@ def _lights_per_lane(lights: Mapping, ids: list[str], polylines: list[np.ndarray
     """(L, T) one-hot column per lane and step. A light names its lane; when that id is not a
     lane of this map (converted files keyed by list position), the light goes to the one lane
     starting at its stop point (within 0.5 m), if exactly one does."""
-    table = np.full((len(ids), steps), _UNKNOWN_LIGHT, dtype=np.int8)
+    table = np.full((len(ids), steps), UNKNOWN_LIGHT, dtype=np.int8)
     index = {lane: k for k, lane in enumerate(ids)}
     starts = np.stack([p[0] for p in polylines]) if polylines else np.zeros((0, 2))
     for key, light in lights.items():
@@ -172,7 +172,7 @@ def _lights_per_lane(lights: Mapping, ids: list[str], polylines: list[np.ndarray
             near = np.flatnonzero(np.linalg.norm(starts - light["stop_point"][:2], axis=1) < 0.5)
             lane = int(near[0]) if len(near) == 1 else None
         if lane is not None:
-            table[lane] = [_TRAFFIC_LIGHT_COLUMN.get(s, _UNKNOWN_LIGHT)
+            table[lane] = [_TRAFFIC_LIGHT_COLUMN.get(s, UNKNOWN_LIGHT)
                            for s in light["state"]["object_state"]]
     return table
 

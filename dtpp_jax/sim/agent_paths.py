@@ -25,6 +25,7 @@ import jax
 import numpy as np
 from flax import struct
 
+from dtpp_jax.data.polylines import turn_between
 from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.sim.idm import AgentPaths
 from dtpp_jax.sim.world import NO_LANE, SimScenario
@@ -158,7 +159,7 @@ def _agent_line(state: np.ndarray, lanes: _LaneTable, reach: float
                    and len(lanes.lines[j]) >= 2]
         if not options:
             break
-        current = min(options, key=lambda j: abs(_turn(lanes.lines[current], lanes.lines[j])))
+        current = min(options, key=lambda j: abs(turn_between(lanes.lines[current], lanes.lines[j])))
         visited.add(current)
         # The successor starts where its predecessor ends: join its points on.
         joint = np.concatenate([pieces[-1][-1:], lanes.lines[current]])
@@ -231,12 +232,6 @@ def _headings(xy: np.ndarray) -> np.ndarray:
 
 def _length(line: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
-
-
-def _turn(line: np.ndarray, following: np.ndarray) -> float:
-    """Heading change (rad) from the end of `line` to the start of `following`."""
-    a, b = line[-1] - line[-2], following[1] - following[0]
-    return float(wrap_angle(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0])))
 
 
 def _empty(count: int, samples: int) -> dict[str, np.ndarray]:

@@ -223,7 +223,7 @@ def test_highd_road_edges_are_the_outer_bounds_and_limit_from_the_sign():
 
 @pytest.mark.parametrize("path", [NGSIM, SIND])
 def test_round_trip_into_scene_and_closed_loop_world(path):
-    from dtpp_jax.sim import world as world_lib
+    from dtpp_jax.sim import world_builder
 
     prep = sn.prepare_scenario(commonroad.load_scenario(require(path)), source=str(path))
     t0, future = 20, 30
@@ -237,7 +237,7 @@ def test_round_trip_into_scene_and_closed_loop_world(path):
     assert len(samples) == 1  # cut_sample validates the Sample
     scene = samples[0].scene
     assert scene.lanes_valid.any() and scene.route_lanes_valid.any() and scene.paths_valid.any()
-    world = world_lib.sim_scenario_from_scenarionet(prep, num_steps=future, t0=t0, ego_id=ego)
+    world = world_builder.sim_scenario_from_scenarionet(prep, num_steps=future, t0=t0, ego_id=ego)
     assert np.asarray(world.lane_on_route).any() and np.asarray(world.lane_half_width_known).any()
 
 

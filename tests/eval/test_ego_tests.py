@@ -8,7 +8,7 @@ from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenario_format
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.eval import ego_tests as E
-from dtpp_jax.sim import world as W
+from dtpp_jax.sim import world_builder
 from ego_builders import BASE, STEPS, T, lane as _lane, road_tracks as _road_tracks, \
     scenario as _scenario, straight as _straight, track as _track
 
@@ -72,8 +72,8 @@ def test_sdc_mode_and_scenes_without_sdc(road):
 def test_world_is_in_the_chosen_vehicles_frame_with_the_sdc_as_an_object(road):
     test = next(t for t in E.select_egos(road, file="road.pkl", history_steps=H)[0]
                 if t.ego_id == "late")
-    world = W.sim_scenario_from_scenarionet(road, num_steps=test.steps, t0=test.t0,
-                                            ego_id="late")
+    world = world_builder.sim_scenario_from_scenarionet(road, num_steps=test.steps, t0=test.t0,
+                                                        ego_id="late")
     k = road.tracks.ids.index("late")
     rear = road.tracks.xy[k, test.t0] - scenario_format.REAR_AXLE_OFFSET_M * np.array([1.0, 0.0])
     np.testing.assert_allclose(np.asarray(world.ego_log)[H, :2] + world.origin, rear, atol=1e-3)
@@ -90,8 +90,8 @@ def _tags(tracks, features=None, ego="ego", name="synthetic"):
     prep = sn.prepare_scenario(_scenario(tracks, features, name=name), source="tags.pkl")
     test = next(t for t in E.select_egos(prep, file="tags.pkl", max_per_scene=0,
                                          history_steps=H)[0] if t.ego_id == ego)
-    world = W.sim_scenario_from_scenarionet(prep, num_steps=test.steps, t0=test.t0,
-                                            ego_id=ego)
+    world = world_builder.sim_scenario_from_scenarionet(prep, num_steps=test.steps, t0=test.t0,
+                                                        ego_id=ego)
     return E.scenario_tags(world, test.steps, scenario_id=name)
 
 

@@ -19,7 +19,7 @@ from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import drivable_map as dm
-from dtpp_jax.sim import rollout, world as W
+from dtpp_jax.sim import rollout, world as W, world_builder
 from dtpp_jax.sim.metrics import drivable, map_queries
 
 BASE = np.array([5000.3, -2000.7])
@@ -77,7 +77,7 @@ def road_scenario(edges="waymo", widths=True):
 
 
 def _world(scenario, cfg=CFG):
-    return W.sim_scenario_from_scenarionet(scenario, num_steps=60, t0=20, cfg=cfg)
+    return world_builder.sim_scenario_from_scenarionet(scenario, num_steps=60, t0=20, cfg=cfg)
 
 
 def _row(world, lane_id, scenario):
@@ -285,7 +285,7 @@ def shared_worlds():
         if prep.sdc_id is None or prep.steps - 20 < 31:
             continue
         steps = min(150, prep.steps - 21)
-        worlds.append(W.sim_scenario_from_scenarionet(prep, num_steps=steps, t0=20))
+        worlds.append(world_builder.sim_scenario_from_scenarionet(prep, num_steps=steps, t0=20))
     if not worlds:
         pytest.skip(f"no scenario with a recorded ego under {folder}")
     return worlds

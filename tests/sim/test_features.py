@@ -14,6 +14,7 @@ from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.scene import Scene
 from dtpp_jax.sim import features as F
 from dtpp_jax.sim import world as W
+from dtpp_jax.sim import world_builder
 from test_world import synthetic_scenario
 
 H = SceneConfig().history_steps
@@ -39,14 +40,14 @@ def _np(tree):
 
 @pytest.fixture(scope="module")
 def synthetic_world():
-    return W.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=STEPS, t0=20)
+    return world_builder.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=STEPS, t0=20)
 
 
 def _shared(name):
     prep = sn.prepare_scenario(sn.load_scenario(require(SCENARIONET_DIR / name)), source=name)
     t0 = prep.current_index if prep.current_index is not None else H - 1
     # Route lanes are matched over t0 .. t0 + 80 like cut_sample's (window + lookahead).
-    world = W.sim_scenario_from_scenarionet(
+    world = world_builder.sim_scenario_from_scenarionet(
         prep, num_steps=STEPS, cfg=W.WorldConfig(route_lookahead_steps=80 - STEPS))
     return prep, t0, world
 
@@ -231,7 +232,7 @@ def test_speed_limit_and_lights_follow_the_ego(synthetic_world):
 
 
 def test_one_compilation_for_same_padded_sizes_and_vmap_matches(synthetic_world):
-    other = W.sim_scenario_from_scenarionet(synthetic_scenario(seed=3), num_steps=STEPS, t0=20)
+    other = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(seed=3), num_steps=STEPS, t0=20)
     before = len(TRACES)
     a = scene_jit(synthetic_world, jnp.int32(4))
     b = scene_jit(other, jnp.int32(7))

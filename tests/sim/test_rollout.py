@@ -15,7 +15,7 @@ from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import Config
 from dtpp_jax.eval.planners import make_planner
 from dtpp_jax.geometry import poses_from_frame
-from dtpp_jax.sim import agent_paths, rollout, world as world_lib
+from dtpp_jax.sim import agent_paths, rollout, world as world_lib, world_builder
 
 CFG = Config()
 H = CFG.scene.history_steps
@@ -56,8 +56,8 @@ def road_scenario(ego_speed, others=(), steps=T0 + 1 + STEPS + 5, name="road"):
 
 
 def make_world(scenario):
-    return world_lib.sim_scenario_from_scenarionet(scenario, num_steps=STEPS, t0=T0,
-                                                   cfg=WORLD_CFG)
+    return world_builder.sim_scenario_from_scenarionet(scenario, num_steps=STEPS, t0=T0,
+                                                       cfg=WORLD_CFG)
 
 
 TRACES = {"count": 0}
@@ -211,8 +211,8 @@ def test_lane_paths_follow_the_straightest_successor():
                 "dynamic_map_states": {}, "map_features": feats,
                 "metadata": {"sdc_id": "ego", "dataset": "waymo",
                              "ts": np.arange(steps) * 0.1}}
-    world = world_lib.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=T0,
-                                                    cfg=WORLD_CFG)
+    world = world_builder.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=T0,
+                                                        cfg=WORLD_CFG)
     agents = agent_paths.reactive_agents(world, max_agents=4, samples=200, spacing=1.0)
     origin = np.asarray(world.origin)
     rows = {int(r): k for k, r in enumerate(agents.rows) if r >= 0}

@@ -9,6 +9,7 @@ from dtpp_jax.config import SceneConfig
 from dtpp_jax.data import scenario_arrays, scenario_format
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import world as W
+from dtpp_jax.sim import world_builder, world_paths
 
 H = SceneConfig().history_steps
 YAW, SPEED = 0.4, 8.0
@@ -70,7 +71,7 @@ def synthetic_scenario(steps=101, parked=30, seed=0):
 
 @pytest.fixture(scope="module")
 def synthetic_world():
-    return W.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20)
+    return world_builder.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20)
 
 
 def test_time_axis_frame_and_ego_log(synthetic_world):
@@ -87,7 +88,7 @@ def test_time_axis_frame_and_ego_log(synthetic_world):
                                scenario_format.REAR_AXLE_OFFSET_M * AHEAD, atol=1e-4)
     assert np.all(world.ego_log[0] == 0.0)
     # A log shorter than the window: the steps past its end are invalid.
-    short = W.sim_scenario_from_scenarionet(synthetic_scenario(steps=50), num_steps=60, t0=20)
+    short = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(steps=50), num_steps=60, t0=20)
     np.testing.assert_array_equal(short.ego_valid, (np.arange(H + 61) >= 1)
                                   & (np.arange(H + 61) < H + 30))
 
@@ -128,7 +129,7 @@ def test_lanes_lights_successors_route(synthetic_world):
 def test_truncation_is_counted_never_silent():
     cfg = W.WorldConfig(max_objects=5, max_lanes=2, lane_points=100, max_crosswalks=0,
                         route_points=50)
-    world = W.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20, cfg=cfg)
+    world = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20, cfg=cfg)
     report = W.truncation_report(world)
     # 31 objects (30 parked, 1 cone) within radius, 5 kept; 3 lanes near, the 2 the ego
     # drives on kept, both longer than 100 points (resampled); 1 crosswalk dropped; the route
@@ -139,7 +140,7 @@ def test_truncation_is_counted_never_silent():
                       "crosswalks": 1, "drivable_polygons": 0}  # no road edges: no corridors
     assert world.objects_present.sum() == 5 and world.lanes_valid[:, 0].sum() == 2
     # The nearest are the ones kept.
-    full = W.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20)
+    full = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20)
     ego = full.ego_center[full.ego_valid][:, None, :2]
     gap = np.where(full.objects_valid[:, full.ego_valid],
                    np.linalg.norm(full.objects[:, full.ego_valid, :2] - ego[None, :, 0], axis=-1),
@@ -175,16 +176,16 @@ def test_expert_route_is_the_logged_rear_axle(synthetic_world):
     # Every driven rear-axle position lies on the route; it starts 10 m behind t0.
     for point in driven[::10, :2]:
         assert np.min(np.linalg.norm(route - point, axis=1)) < 0.3
-    np.testing.assert_allclose(route[0], driven[0, :2] - W.ROUTE_BACK_M * AHEAD, atol=1e-3)
+    np.testing.assert_allclose(route[0], driven[0, :2] - world_paths.ROUTE_BACK_M * AHEAD, atol=1e-3)
     np.testing.assert_allclose(np.linalg.norm(np.diff(route, axis=0), axis=1), 0.5, atol=1e-3)
 
 
 def test_stack_and_validate_errors(synthetic_world):
-    other = W.sim_scenario_from_scenarionet(synthetic_scenario(seed=1), num_steps=60, t0=20)
+    other = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(seed=1), num_steps=60, t0=20)
     batch = W.stack_scenarios([synthetic_world, other])
     assert batch.objects.shape == (2,) + synthetic_world.objects.shape
     batch.validate()
-    longer = W.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=61, t0=20)
+    longer = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=61, t0=20)
     with pytest.raises(ValueError, match="ego_log"):
         W.stack_scenarios([synthetic_world, longer])
     with pytest.raises(ValueError, match="empty"):
@@ -199,12 +200,12 @@ def test_stack_and_validate_errors(synthetic_world):
 def test_builder_errors_name_the_problem():
     scenario = synthetic_scenario()
     with pytest.raises(ValueError, match="ego track 'nobody' not found"):
-        W.sim_scenario_from_scenarionet(scenario, num_steps=10, ego_id="nobody")
+        world_builder.sim_scenario_from_scenarionet(scenario, num_steps=10, ego_id="nobody")
     with pytest.raises(ValueError, match="t0=500"):
-        W.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=500)
+        world_builder.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=500)
     scenario["tracks"]["ego"]["state"]["valid"][20] = False
     with pytest.raises(ValueError, match="not observed at step t0=20"):
-        W.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=20)
+        world_builder.sim_scenario_from_scenarionet(scenario, num_steps=10, t0=20)
 
 
 # ------------------------------------------------------------------------- shared scenes
@@ -217,7 +218,7 @@ SHARED = ["waymo/sd_waymo_2a1e44d405a6833f.pkl", "waymo/sd_waymo_8a346109094cd5a
 def test_shared_scenes_fit_the_default_maxima(name):
     prep = sn.prepare_scenario(sn.load_scenario(require(SCENARIONET_DIR / name)), source=name)
     steps = 60 if name.startswith("waymo") else 150
-    world = W.sim_scenario_from_scenarionet(prep, num_steps=steps)
+    world = world_builder.sim_scenario_from_scenarionet(prep, num_steps=steps)
     report = W.truncation_report(world)
     assert report["objects"] == report["lanes"] == report["crosswalks"] == 0, report
     assert report["successors"] == report["route_points"] == 0, report
