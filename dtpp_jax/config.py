@@ -1,12 +1,17 @@
 """Frozen, keyword-only configuration dataclasses for every knob of dtpp-jax.
 
 Presets live in `configs/` (paper, reference, cpu, tiny); each exposes `get_config()`.
-All configs are hashable, so they can be passed to `jax.jit` as static arguments.
+All configs are hashable, so they can be passed to `jax.jit` as static arguments. The
+simulator's, the closed-loop world's and the evaluation's sections are defined beside this
+module (config_sim, config_eval) and held by `Config` like the others.
 """
 from __future__ import annotations
 
 import dataclasses
 from typing import Any, Literal
+
+from dtpp_jax.config_eval import BaselineConfig, OpenLoopConfig
+from dtpp_jax.config_sim import SimConfig, WorldConfig
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -154,6 +159,10 @@ class Config:
     planner: PlannerConfig = PlannerConfig()
     loss: LossConfig = LossConfig()
     optim: OptimConfig = OptimConfig()
+    sim: SimConfig = SimConfig()  # closed-loop simulator and nuPlan's metrics
+    world: WorldConfig = WorldConfig()  # closed-loop world sizes and radii
+    open_loop: OpenLoopConfig = OpenLoopConfig()  # nuPlan's open-loop score
+    baselines: BaselineConfig = BaselineConfig()  # IDM and PDM-Closed-style planners
     seed: int = 0
 
 
@@ -211,15 +220,26 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(data: dict) -> Config:
-    """Inverse of `to_dict` (tuples restored)."""
-    sections = {"scene": SceneConfig, "model": ModelConfig, "planner": PlannerConfig,
-                "loss": LossConfig, "optim": OptimConfig}
+def from_dict(data: dict, template: Any = None) -> Any:
+    """Inverse of `to_dict` (tuples restored), onto `template` (default: Config()).
+
+    Sections and keys missing from `data` keep the template's values, so a config saved
+    before a section existed still loads; an unknown key raises KeyError.
+    """
+    node = Config() if template is None else template
+    fields = {f.name for f in dataclasses.fields(node)}
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
-        if key in sections:
-            kwargs[key] = sections[key](**{k: tuple(v) if isinstance(v, list) else v
-                                           for k, v in value.items()})
+        if key not in fields:
+            raise KeyError(f"unknown config key {key!r} for {type(node).__name__}")
+        current = getattr(node, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            kwargs[key] = from_dict(value, current)
         else:
-            kwargs[key] = value
-    return Config(**kwargs)
+            kwargs[key] = _tuples(value)
+    return dataclasses.replace(node, **kwargs)
+
+
+def _tuples(value: Any) -> Any:
+    """JSON lists (nested) back to tuples."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value

@@ -1,5 +1,5 @@
-"""What the evaluation programs share: the planners' parameters from a checkpoint and the
-ego-test arguments (used by train.evaluate and train.closed_loop)."""
+"""What the evaluation programs share: the config with its --set overrides, the planners'
+parameters from a checkpoint and the ego-test arguments (train.evaluate, train.closed_loop)."""
 from __future__ import annotations
 
 import argparse
@@ -8,13 +8,26 @@ from pathlib import Path
 import jax
 
 from dtpp_jax import model
-from dtpp_jax.config import Config, from_dict
+import configs
+from dtpp_jax.config import Config, from_dict, replace
 from dtpp_jax.training.optim import make_optimizer
 from train import checkpoint
-from train.train import abstract_state
+from train.train import abstract_state, parse_overrides
 
 NEEDS_PARAMS = ("dtpp", "dtpp_no_prune", "tpp")  # planners that read model parameters
 EGO_MODES = ("sdc", "vehicles")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """--config (a preset) and --set KEY=VALUE overrides of any of its sections."""
+    parser.add_argument("--config", default="cpu", help="used when no checkpoint is given")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override, e.g. --set sim.tracker.lateral_r=2 (repeatable)")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The --config preset with the --set overrides applied."""
+    return replace(configs.load(args.config), **parse_overrides(args.set))
 
 
 def load_params(checkpoint_dir: str, cfg: Config | None = None):

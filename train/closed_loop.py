@@ -41,9 +41,9 @@ from dtpp_jax.eval import ego_tests, statistics
 from dtpp_jax.eval.planners import PLANNERS, make_planner
 from dtpp_jax.sim import agent_paths, rollout, world as world_lib, world_builder
 from dtpp_jax.sim.metrics import METRICS
-from dtpp_jax.sim.sim_config import SimConfig
 from train.allocator import use_tcmalloc
-from train.cli_common import EGO_MODES, add_ego_arguments, planner_params
+from train.cli_common import (EGO_MODES, add_config_arguments, add_ego_arguments,
+                              config_from_args, planner_params)
 from train.xla_options import (EVALUATION_PRESET, add_xla_argument, compiler_options,
                                set_cpu_devices)
 
@@ -96,8 +96,7 @@ def load_scenario_any(path: str | Path) -> dict:
 
 
 def load_worlds(data_dir: str | Path, *, cfg: Config, num_steps: int, max_scenes: int = 0,
-                ego: str = "sdc", max_egos: int = 8,
-                world_cfg: world_lib.WorldConfig = world_lib.WorldConfig(), files=None
+                ego: str = "sdc", max_egos: int = 8, files=None
                 ) -> tuple[list[Entry], list[tuple[str, str]]]:
     """([Entry], [(input, reason)]) for the ego-tests of the scenarios under data_dir (or
     exactly `files`, a list of inputs, when given). max_scenes caps the scenarios read (0 =
@@ -124,14 +123,13 @@ def load_worlds(data_dir: str | Path, *, cfg: Config, num_steps: int, max_scenes
         scenes += 1
         for test in tests:
             try:
-                entries.append(_entry(prep, test, cfg, world_cfg))
+                entries.append(_entry(prep, test, cfg))
             except (ValueError, KeyError, TypeError, IndexError) as err:
                 failures.append((f"{file} (ego {test.ego_id})", f"{type(err).__name__}: {err}"))
     return entries, failures
 
 
-def load_listed(list_file: str | Path, data_dir: str | Path, *, cfg: Config,
-                world_cfg: world_lib.WorldConfig = world_lib.WorldConfig()
+def load_listed(list_file: str | Path, data_dir: str | Path, *, cfg: Config
                 ) -> tuple[list[Entry], list[tuple[str, str]]]:
     """([Entry], [(input, reason)]) for exactly the ego-tests of a benchmark list
     (train.benchmark; inputs relative to data_dir), in the list's order."""
@@ -151,15 +149,15 @@ def load_listed(list_file: str | Path, data_dir: str | Path, *, cfg: Config,
                 test = ego_tests.EgoTest(file=str(file), scenario_id=item["scenario_id"],
                                          ego_id=item["ego_id"], is_sdc=item["is_sdc"],
                                          t0=int(item["t0"]), steps=int(item["steps"]))
-                entries.append(_entry(prep, test, cfg, world_cfg))
+                entries.append(_entry(prep, test, cfg))
         except (ValueError, KeyError, TypeError, IndexError, OSError, ImportError) as err:
             failures.append((str(file), f"{type(err).__name__}: {err}"))
     return entries, failures
 
 
-def _entry(prep, test: ego_tests.EgoTest, cfg: Config, world_cfg) -> Entry:
+def _entry(prep, test: ego_tests.EgoTest, cfg: Config) -> Entry:
     world = world_builder.sim_scenario_from_scenarionet(
-        prep, num_steps=test.steps, t0=test.t0, ego_id=test.ego_id, cfg=world_cfg,
+        prep, num_steps=test.steps, t0=test.t0, ego_id=test.ego_id, cfg=cfg.world,
         scene_cfg=cfg.scene, planner_cfg=cfg.planner, source=test.file)
     if not np.asarray(world.lane_on_route).any():
         raise ValueError("no lane along the ego's recorded future (off the mapped roads)")
@@ -190,7 +188,7 @@ def device_batch_size(batch_size: int, num_devices: int) -> int:
 
 
 def simulate_planner(name: str, cfg: Config, params, entries, *, reactive: bool,
-                     batch_size: int, sim_cfg: SimConfig = SimConfig(), seed: int = 0,
+                     batch_size: int, seed: int = 0,
                      lane_half_width: float = rollout.LANE_HALF_WIDTH_M,
                      xla: str = EVALUATION_PRESET):
     """Run one planner on every ego-test (compiled with the train.xla_options preset `xla`,
@@ -212,7 +210,7 @@ def simulate_planner(name: str, cfg: Config, params, entries, *, reactive: bool,
         if first:
             compiled[steps] = jax.jit(jax.vmap(functools.partial(
                 rollout.simulate, planner, num_steps=steps, reactive=reactive,
-                scene_cfg=cfg.scene, planner_cfg=cfg.planner, sim_cfg=sim_cfg,
+                scene_cfg=cfg.scene, planner_cfg=cfg.planner, sim_cfg=cfg.sim,
                 lane_half_width=lane_half_width),
                 in_axes=(None, 0, 0)), compiler_options=compiler_options(xla))
         stacked = world_lib.stack_scenarios([entries[i].world for i in members])
@@ -407,7 +405,7 @@ def main(argv=None) -> None:
                         help=f"comma-separated, of {PLANNERS}")
     parser.add_argument("--reactive", action="store_true")
     parser.add_argument("--checkpoint")
-    parser.add_argument("--config", default="cpu", help="used when no checkpoint is given")
+    add_config_arguments(parser)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--max-scenes", type=int, default=0)
     parser.add_argument("--steps", type=int, default=150)
@@ -419,9 +417,7 @@ def main(argv=None) -> None:
     add_xla_argument(parser, "the simulation")
     args = parser.parse_args(argv)
     set_cpu_devices(args.cpu_devices)  # before the first JAX computation
-    import configs
-
-    closed_loop_report(configs.load(args.config), args.checkpoint, args.data, Path(args.out),
+    closed_loop_report(config_from_args(args), args.checkpoint, args.data, Path(args.out),
                        planners=tuple(args.planner.split(",")), reactive=args.reactive,
                        batch_size=args.batch, max_scenes=args.max_scenes, num_steps=args.steps,
                        ego=args.ego, max_egos=args.max_egos, tests=args.tests,

@@ -19,14 +19,14 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-import configs
 from dtpp_jax import model
 from dtpp_jax.config import Config
 from dtpp_jax.data import shards
 from dtpp_jax.eval import open_loop_eval
 from dtpp_jax.eval.planners import PLANNERS, make_planner
 from train.allocator import use_tcmalloc
-from train.cli_common import NEEDS_PARAMS, add_ego_arguments, load_params
+from train.cli_common import (NEEDS_PARAMS, add_config_arguments, add_ego_arguments,
+                              config_from_args, load_params)
 from train.closed_loop import closed_loop_report
 from train.xla_options import EVALUATION_PRESET, add_xla_argument, compiler_options
 
@@ -54,7 +54,8 @@ def open_loop_metrics(planner: str, cfg: Config, params, dataset, *, batch_size:
     used = len(arrays["plan"])
     truth = shards.take(dataset, order[:used]).truth
     scene_ids = dataset.scene_ids[:used]
-    score_fn = jax.jit(open_loop_eval.scene_score, compiler_options=compiler_options(xla))
+    score_fn = jax.jit(functools.partial(open_loop_eval.scene_score, cfg=cfg.open_loop),
+                       compiler_options=compiler_options(xla))
     scores = open_loop_eval.scene_scores(score_fn, arrays["plan"], np.asarray(truth.ego_future),
                                          np.asarray(truth.ego_future_valid), scene_ids)
     summary = {"planner": planner, "samples": used, "scenes": len(scores),
@@ -138,7 +139,7 @@ def main(argv=None) -> None:
                         choices=("open_loop", "closed_loop_nonreactive", "closed_loop_reactive"))
     parser.add_argument("--planner", default="dtpp", help=f"comma-separated, of {PLANNERS}")
     parser.add_argument("--checkpoint", help="training workdir (for DTPP planners)")
-    parser.add_argument("--config", default="cpu", help="used when no checkpoint is given")
+    add_config_arguments(parser)
     parser.add_argument("--data", required=True)
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", required=True)
@@ -146,7 +147,7 @@ def main(argv=None) -> None:
     add_xla_argument(parser, "the planners")
     add_ego_arguments(parser)
     args = parser.parse_args(argv)
-    cfg = configs.load(args.config)
+    cfg = config_from_args(args)
     planners = tuple(args.planner.split(","))
     if args.mode == "open_loop":
         open_loop_report(cfg, args.checkpoint, args.data, Path(args.out), planners=planners,

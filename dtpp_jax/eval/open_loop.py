@@ -11,30 +11,13 @@ Pure functions; vmap over scenarios, the caller jits.
 """
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from dtpp_jax.config_eval import OpenLoopConfig
 from dtpp_jax.masked import masked_mean
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class OpenLoopConfig:
-    """Horizons (s), thresholds and weights of nuPlan's open-loop score."""
-
-    dt: float = 0.1
-    horizons: tuple[float, ...] = (3.0, 5.0, 8.0)
-    thresholds: tuple[float, float, float, float] = (8.0, 8.0, 0.8, 0.8)  # ADE, FDE, AHE, FHE
-    weights: tuple[float, float, float, float] = (1.0, 1.0, 2.0, 2.0)
-    miss_thresholds: tuple[float, ...] = (6.0, 8.0, 16.0)  # m, one per horizon
-    max_miss_rate: float = 0.3
-    prediction_horizons: tuple[float, ...] = (3.0, 8.0)
-
-    def horizon_steps(self, horizons=None) -> tuple[int, ...]:
-        """Horizons (s; the score's by default) as step counts at `dt`."""
-        return tuple(int(round(h / self.dt)) for h in (self.horizons if horizons is None else horizons))
 
 
 ERROR_NAMES = ("ade", "fde", "ahe", "fhe")

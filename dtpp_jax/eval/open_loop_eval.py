@@ -10,6 +10,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from dtpp_jax.config_eval import OpenLoopConfig
 from dtpp_jax.eval import open_loop
 from dtpp_jax.planner.interface import PlannerInput
 from dtpp_jax.scene import Sample
@@ -43,7 +44,7 @@ def sample_metrics(planner_fn, params, batch: Sample, key: jax.Array) -> dict:
 
 
 def scene_score(plans, experts, expert_valid, frame_valid, *,
-                cfg: open_loop.OpenLoopConfig = open_loop.OpenLoopConfig()) -> jax.Array:
+                cfg: OpenLoopConfig = OpenLoopConfig()) -> jax.Array:
     """() f32 nuPlan open-loop score of one scene's frames; jit this function.
 
     plans, experts: (F, 80, 3) m / rad; expert_valid: (F, 80) bool; frame_valid: (F,) bool.

@@ -110,7 +110,7 @@ def _constant_velocity(*, cfg: Config) -> PlannerFn:
 def _idm(*, cfg: Config) -> PlannerFn:
     def planner(params, inputs: PlannerInput, key) -> PlannerResult:
         del params, key
-        plan, usable = baselines.idm_plan(inputs.scene, cfg=cfg)
+        plan, usable = baselines.idm_plan(inputs.scene, cfg=cfg, baseline=cfg.baselines)
         return _guarded(plan, usable, usable, inputs.scene, cfg=cfg)
 
     return planner
@@ -119,7 +119,7 @@ def _idm(*, cfg: Config) -> PlannerFn:
 def _pdm_closed(*, cfg: Config) -> PlannerFn:
     def planner(params, inputs: PlannerInput, key) -> PlannerResult:
         del params, key
-        out = baselines.pdm_closed_plan(inputs.scene, cfg=cfg)
+        out = baselines.pdm_closed_plan(inputs.scene, cfg=cfg, baseline=cfg.baselines)
         return _guarded(out.plan, out.valid, out.valid, inputs.scene, cfg=cfg)
 
     return planner

@@ -15,7 +15,7 @@ from flax import struct
 
 from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.sim import geometry
-from dtpp_jax.sim.sim_config import VehicleConfig
+from dtpp_jax.config_sim import VehicleConfig
 
 
 @struct.dataclass

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dtpp_jax.sim import geometry
-from dtpp_jax.sim.sim_config import IDMConfig
+from dtpp_jax.config_sim import IDMConfig
 
 LEADER_CANDIDATES = 8  # obstacles per agent given the exact box test (module docstring)
 

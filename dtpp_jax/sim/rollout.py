@@ -51,7 +51,7 @@ from dtpp_jax.planner.interface import PlannerInput
 from dtpp_jax.sim import bicycle, drivable_map, features, geometry, idm, scores, tracker
 from dtpp_jax.sim.agent_paths import ReactiveAgents
 from dtpp_jax.sim.metrics import STATIC, MetricMap, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 from dtpp_jax.sim.world import SimScenario
 
 METRIC_LANES = 64  # lanes handed to the metrics (nearest to the simulated ego path)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from dtpp_jax.sim.metrics import METRICS, MetricResult, Rollout, evaluate_metrics
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 MULTIPLIER_METRICS = ("no_ego_at_fault_collisions", "drivable_area_compliance",
                       "driving_direction_compliance", "ego_is_making_progress")

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from dtpp_jax.geometry import wrap_angle
 from dtpp_jax.sim import bicycle, geometry
 from dtpp_jax.sim.bicycle import EgoState
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 def reference_from_plan(state: EgoState, plan):

@@ -10,12 +10,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
+from dtpp_jax.config_sim import VehicleConfig, WorldConfig
 from dtpp_jax.data import scenario_arrays, scenario_format, scene_features
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.geometry import vectors_to_frame, wrap_angle
 from dtpp_jax.sim import drivable_map
-from dtpp_jax.sim.sim_config import VehicleConfig
-from dtpp_jax.sim.world import NO_LANE, SimScenario, WorldConfig
+from dtpp_jax.sim.world import NO_LANE, SimScenario
 from dtpp_jax.sim.world_paths import expert_route, world_reference_paths
 
 MIN_EGO_BOX_M = 0.5  # a recorded ego box smaller than this in length or width is not used

@@ -10,13 +10,13 @@ import dataclasses
 import numpy as np
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
+from dtpp_jax.config_sim import WorldConfig
 from dtpp_jax.data import paths
 from dtpp_jax.data import scene_features
 from dtpp_jax.data.path_search import SMOOTHING_WINDOW_M, smoothed_lane
 from dtpp_jax.data.polylines import heading_and_curvature, resample_polyline, turn_between
 from dtpp_jax.data.scene_features import pad_rows
 from dtpp_jax.geometry import wrap_angle
-from dtpp_jax.sim.world import WorldConfig
 
 
 ROUTE_BACK_M = 10.0  # the expert route starts this far behind the ego (reversing shows)

@@ -13,6 +13,7 @@ import pytest
 
 import configs
 from dtpp_jax.config import replace
+from dtpp_jax.config_eval import BaselineConfig
 from dtpp_jax.data.synthetic import synthetic_batch, synthetic_sample
 from dtpp_jax.eval import baselines
 from dtpp_jax.sim import bicycle, tracker
@@ -21,7 +22,7 @@ from dtpp_jax.sim.geometry import box_corners, boxes_overlap
 from dtpp_jax.sim.metrics import MetricMap, Rollout, evaluate_metrics
 
 CFG = configs.load("tiny")
-BASE = baselines.BaselineConfig()
+BASE = BaselineConfig()
 VEHICLE = BASE.sim.vehicle
 FRONT = VEHICLE.rear_axle_to_center + 0.5 * VEHICLE.length  # rear axle -> bumper
 AGENT_LENGTH, AGENT_WIDTH = 4.5, 1.9

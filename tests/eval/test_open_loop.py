@@ -4,9 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dtpp_jax.config_eval import OpenLoopConfig
 from dtpp_jax.eval import open_loop
 
-CFG = open_loop.OpenLoopConfig()
+CFG = OpenLoopConfig()
 FRAMES, STEPS = 5, 80
 _SCORE = jax.jit(jax.vmap(lambda p, e, v, f: open_loop.open_loop_score(p, e, v, f, cfg=CFG)))
 

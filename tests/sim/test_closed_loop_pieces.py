@@ -8,7 +8,7 @@ import pytest
 import rollout_builders as rb
 from dtpp_jax.sim import bicycle, idm, scores, tracker
 from dtpp_jax.sim.metrics import VEHICLE, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 CFG = SimConfig()
 

@@ -17,6 +17,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
+from dtpp_jax.config_sim import WorldConfig
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import drivable_map as dm
 from dtpp_jax.sim import rollout, world as W, world_builder
@@ -25,7 +26,7 @@ from dtpp_jax.sim.metrics import drivable, map_queries
 BASE = np.array([5000.3, -2000.7])
 H = SceneConfig().history_steps
 STEPS = 101
-CFG = W.WorldConfig(max_objects=4, max_lanes=4, lane_points=700, max_crosswalks=1,
+CFG = WorldConfig(max_objects=4, max_lanes=4, lane_points=700, max_crosswalks=1,
                     path_samples=1500, route_points=400, max_drivable_polygons=512)
 
 

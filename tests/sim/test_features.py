@@ -7,6 +7,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
+from dtpp_jax.config_sim import WorldConfig
 from dtpp_jax.data import scenario_arrays, scene_features
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.data.polylines import heading_and_curvature, resample_polyline
@@ -48,7 +49,7 @@ def _shared(name):
     t0 = prep.current_index if prep.current_index is not None else H - 1
     # Route lanes are matched over t0 .. t0 + 80 like cut_sample's (window + lookahead).
     world = world_builder.sim_scenario_from_scenarionet(
-        prep, num_steps=STEPS, cfg=W.WorldConfig(route_lookahead_steps=80 - STEPS))
+        prep, num_steps=STEPS, cfg=WorldConfig(route_lookahead_steps=80 - STEPS))
     return prep, t0, world
 
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dtpp_jax.sim import idm
-from dtpp_jax.sim.sim_config import IDMConfig
+from dtpp_jax.config_sim import IDMConfig
 
 CFG = IDMConfig()
 NO_REMOVAL = dataclasses.replace(CFG, removal_distance=1e4)  # long runs away from a parked ego

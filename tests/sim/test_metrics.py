@@ -8,7 +8,7 @@ import rollout_builders as rb
 from dtpp_jax.sim import scores
 from dtpp_jax.sim.metrics import (METRICS, STATIC, VEHICLE, MetricResult, collision_events,
                                   comfort_checks, evaluate_metrics)
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 CFG = SimConfig()
 _SCORE = jax.jit(jax.vmap(lambda r: scores.score_rollout(r, cfg=CFG)))

@@ -16,7 +16,7 @@ from dtpp_jax.sim import rollout as sim_rollout
 from dtpp_jax.sim import scores
 from dtpp_jax.sim.metrics import STATIC, VEHICLE, MetricMap, Rollout, comfort_signals
 from dtpp_jax.sim.savgol import savgol_filter
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 CFG = SimConfig()
 T, N, DT = 151, 3, 0.1

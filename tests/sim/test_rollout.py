@@ -13,6 +13,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import Config
+from dtpp_jax.config_sim import WorldConfig
 from dtpp_jax.eval.planners import make_planner
 from dtpp_jax.geometry import poses_from_frame
 from dtpp_jax.sim import agent_paths, rollout, world as world_lib, world_builder
@@ -21,7 +22,7 @@ CFG = Config()
 H = CFG.scene.history_steps
 T0 = H - 1  # log step of t0: the first with a full 2 s history
 STEPS = 50  # 5 s closed loop
-WORLD_CFG = world_lib.WorldConfig(max_objects=6, max_lanes=4, lane_points=400,
+WORLD_CFG = WorldConfig(max_objects=6, max_lanes=4, lane_points=400,
                                   max_crosswalks=1, path_samples=1500, route_points=400)
 ROAD_Y, EGO_X0 = 50.0, 100.0
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dtpp_jax.sim import bicycle, tracker
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 CFG = SimConfig()
 DT = 0.1

@@ -6,6 +6,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
+from dtpp_jax.config_sim import WorldConfig
 from dtpp_jax.data import scenario_arrays, scenario_format
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import world as W
@@ -127,7 +128,7 @@ def test_lanes_lights_successors_route(synthetic_world):
 
 
 def test_truncation_is_counted_never_silent():
-    cfg = W.WorldConfig(max_objects=5, max_lanes=2, lane_points=100, max_crosswalks=0,
+    cfg = WorldConfig(max_objects=5, max_lanes=2, lane_points=100, max_crosswalks=0,
                         route_points=50)
     world = world_builder.sim_scenario_from_scenarionet(synthetic_scenario(), num_steps=60, t0=20, cfg=cfg)
     report = W.truncation_report(world)

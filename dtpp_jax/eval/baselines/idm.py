@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dtpp_jax.config import Config
-from dtpp_jax.eval.baselines.config import BaselineConfig
+from dtpp_jax.config_eval import BaselineConfig
 from dtpp_jax.eval.baselines.path_geometry import (coarse_samples, lateral_profile, on_lanes,
                                                    path_pose, path_usable, project_on_path,
                                                    route_centreline)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dtpp_jax.config import Config
-from dtpp_jax.eval.baselines.config import BaselineConfig
+from dtpp_jax.config_eval import BaselineConfig
 from dtpp_jax.eval.baselines.idm import (AgentForecast, Centreline, IDMRollout, Proposal,
                                          centreline, ego_speed, forecast_agents, idm_rollout,
                                          start_on_path, target_speed_limit)

@@ -19,7 +19,7 @@ from dtpp_jax.sim.metrics.speed_limit import speed_limit_compliance
 from dtpp_jax.sim.metrics.ttc import time_to_collision, time_to_collision_within_bound
 from dtpp_jax.sim.metrics.containers import (BICYCLE, PEDESTRIAN, STATIC, VEHICLE, MetricMap, MetricResult,
                                         Rollout)
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 MetricFn = Callable[..., MetricResult]
 

@@ -16,7 +16,7 @@ from flax import struct
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.metrics import ego_geometry
 from dtpp_jax.sim.metrics.containers import STATIC, MetricResult, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 @struct.dataclass

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
 from dtpp_jax.sim.savgol import savgol_filter
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 def yaw_acceleration(rollout: Rollout, *, cfg: SimConfig = SimConfig()):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from dtpp_jax.sim import bicycle
 from dtpp_jax.sim.metrics import map_queries
 from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 NO_LANE = -1
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 
 from dtpp_jax.sim.metrics import ego_geometry, map_queries
 from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 def corner_outside_distances(rollout: Rollout, *, cfg: SimConfig = SimConfig()):

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from dtpp_jax.sim import bicycle, geometry
 from dtpp_jax.sim.metrics import map_queries
 from dtpp_jax.sim.metrics.containers import Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 OBJECT_BOX_COLUMNS = (0, 1, 2, 5, 6)  # x, y, yaw, length, width of OBJECT_COLUMNS
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from dtpp_jax.sim import bicycle, geometry
 from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 def route_progress(centres, route, route_valid, *, corridor: float):

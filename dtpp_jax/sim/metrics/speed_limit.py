@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from dtpp_jax.sim.metrics.containers import MetricResult, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 def speed_limit_compliance(rollout: Rollout, *, cfg: SimConfig = SimConfig()) -> MetricResult:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.metrics import collisions, ego_geometry, map_queries
 from dtpp_jax.sim.metrics.containers import STATIC, MetricResult, Rollout
-from dtpp_jax.sim.sim_config import SimConfig
+from dtpp_jax.config_sim import SimConfig
 
 
 def time_to_collision(rollout: Rollout, *, cfg: SimConfig = SimConfig()):

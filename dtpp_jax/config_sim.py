@@ -1,8 +1,8 @@
-"""Frozen configuration of the closed-loop simulator and nuPlan's metrics.
+"""Frozen configuration of the closed-loop simulator, nuPlan's metrics and the closed-loop
+world (the bottom floor: dtpp_jax.config.Config holds them as `sim` and `world`).
 
-Every constant comes from /work/shared/NUPLAN_METRICS.md. These dataclasses live here (not in
-dtpp_jax/config.py) so that the simulator is self-contained; `Config` can hold a `SimConfig`
-later without any change to these fields. All are hashable (usable as jit static arguments).
+Every simulator and metric constant comes from /work/shared/NUPLAN_METRICS.md. All are
+hashable (usable as jit static arguments).
 """
 from __future__ import annotations
 
@@ -105,3 +105,29 @@ class SimConfig:
     tracker: TrackerConfig = TrackerConfig()
     idm: IDMConfig = IDMConfig()
     metrics: MetricsConfig = MetricsConfig()
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class WorldConfig:
+    """Padded maxima and selection radii of a SimScenario.
+
+    The defaults cover the shared ScenarioNet scenes (at most 211 objects and 253 lanes
+    within 100 m of the ego's log, 16 crosswalks, 6 successors); two Waymo lanes of 549 and
+    736 points are resampled to `lane_points` (counted as 'lane_points').
+    """
+
+    max_objects: int = 256  # N
+    max_lanes: int = 256  # L
+    lane_points: int = 512  # Q, whole lane centre lines (longer ones are resampled)
+    max_successors: int = 8
+    max_crosswalks: int = 32  # C
+    path_samples: int = 3000  # S_world: 300 m at 0.1 m, covers a 15 s rollout + horizon
+    route_points: int = 1200  # R, expert route centreline
+    route_spacing_m: float = 0.5
+    object_radius_m: float = 150.0
+    map_radius_m: float = 100.0  # 80 m scene radius + room for the ego to leave its log
+    route_lookahead_steps: int = 80  # route lanes: matched up to this far past the window
+    max_drivable_polygons: int = 1024  # G road-corridor quads (the shared scenes need <= 813)
+    corridor_spacing_m: float = 2.0  # lane samples of the corridors, at most this far apart
+    corridor_cap_m: float = 5.0  # the widest a corridor reaches either side of its lane
+    drivable_radius_m: float = 20.0  # corridors kept within this of the ego's logged path

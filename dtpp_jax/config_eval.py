@@ -1,14 +1,34 @@
-"""Knobs of the rule-based baselines (IDM and PDM-Closed-style)."""
+"""Frozen configuration of the evaluation: nuPlan's open-loop score and the rule-based
+baselines (the bottom floor: dtpp_jax.config.Config holds them as `open_loop` and
+`baselines`). Hashable (usable as jit static arguments).
+"""
 from __future__ import annotations
 
 import dataclasses
 
-from dtpp_jax.sim.sim_config import IDMConfig, SimConfig
+from dtpp_jax.config_sim import IDMConfig, SimConfig
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OpenLoopConfig:
+    """Horizons (s), thresholds and weights of nuPlan's open-loop score."""
+
+    dt: float = 0.1
+    horizons: tuple[float, ...] = (3.0, 5.0, 8.0)
+    thresholds: tuple[float, float, float, float] = (8.0, 8.0, 0.8, 0.8)  # ADE, FDE, AHE, FHE
+    weights: tuple[float, float, float, float] = (1.0, 1.0, 2.0, 2.0)
+    miss_thresholds: tuple[float, ...] = (6.0, 8.0, 16.0)  # m, one per horizon
+    max_miss_rate: float = 0.3
+    prediction_horizons: tuple[float, ...] = (3.0, 8.0)
+
+    def horizon_steps(self, horizons=None) -> tuple[int, ...]:
+        """Horizons (s; the score's by default) as step counts at `dt`."""
+        return tuple(int(round(h / self.dt)) for h in (self.horizons if horizons is None else horizons))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class BaselineConfig:
-    """Metres, seconds, m/s. Frozen and hashable (a static argument under jit)."""
+    """Knobs of the rule-based baselines (IDM and PDM-Closed-style). Metres, seconds, m/s."""
 
     # nuPlan's IDM constants; the ego may brake up to 5 m/s^2 (PlannerConfig.accel_range),
     # harder than the reactive agents' -2 clip, so that it can stop for what it sees late.
