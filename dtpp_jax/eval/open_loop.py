@@ -7,10 +7,9 @@ over valid frames per horizon, then over horizons; score_i = max(0, 1 - e_i / th
 thresholds 8 m, 8 m, 0.8 rad, 0.8 rad and weights 1, 1, 2, 2. Multiplier: 0 if at some
 horizon more than 30 % of the frames have a maximum displacement above 6 / 8 / 16 m.
 Plans and experts are (T, 3) x, y (m), heading (rad) at t = dt .. T dt, aligned in time.
-Pure functions; vmap over scenarios, the caller jits.
+Pure functions; vmap over scenarios, the caller jits. Settings: config_eval.OpenLoopConfig.
 """
 from __future__ import annotations
-
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +17,6 @@ from flax import struct
 
 from dtpp_jax.config_eval import OpenLoopConfig
 from dtpp_jax.masked import masked_mean
-
 
 ERROR_NAMES = ("ade", "fde", "ahe", "fhe")
 
