@@ -81,7 +81,14 @@ def stack_tracks(tracks: Mapping, steps: int, dt: float) -> Tracks:
         xy=state("position"), heading=heading, velocity=velocity,
         accel=_observed_rate(velocity, valid, dt),
         yaw_rate=_observed_rate(heading, valid, dt, angular=True),
-        size=np.stack([state("length"), state("width")], axis=-1), valid=valid)
+        size=length_first(np.stack([state("length"), state("width")], axis=-1)), valid=valid)
+
+
+def length_first(size: np.ndarray) -> np.ndarray:
+    """Boxes (N, T, 2) as (length, width) with length >= width (m). ScenarioNet's nuScenes
+    converter writes the recorded ego's length and width swapped (4.08 m wide, 1.73 m long);
+    no road user is wider than long."""
+    return np.sort(size, axis=-1)[..., ::-1]
 
 
 def _kind(track_type: str) -> int:

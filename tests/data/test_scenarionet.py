@@ -504,3 +504,16 @@ def test_whole_shared_directory():
     _, moving = sn.load_scenarionet_dir(root, all_vehicles=True, build_paths=False)
     print(f"all_vehicles, stride 1 s: {len(moving.samples)} samples")
     assert len(moving.samples) > len(samples) and len(moving.empty) == 3
+
+
+def test_swapped_box_is_read_length_first():
+    """ScenarioNet's nuScenes files give the recorded ego 1.73 m long and 4.08 m wide."""
+    raw = synthetic()
+    for key, value in (("length", 1.73), ("width", 4.08)):
+        raw["tracks"]["ego"]["state"][key][:] = value
+    prep = sn.prepare_scenario(raw)
+    ego = prep.tracks.ids.index("ego")
+    np.testing.assert_allclose(prep.tracks.size[ego], np.tile([4.08, 1.73], (raw["length"], 1)),
+                               rtol=1e-6)
+    mover = prep.tracks.ids.index("mover")
+    np.testing.assert_allclose(prep.tracks.size[mover, 0], [4.5, 2.0])
