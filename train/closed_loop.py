@@ -57,6 +57,7 @@ class Entry:
     test: ego_tests.EgoTest
     world: world_lib.SimScenario
     tags: tuple[str, ...]
+    source: str = "unknown"  # the recording's data set (metadata 'dataset'), e.g. waymo, highd
 
     @property
     def steps(self) -> int:
@@ -85,6 +86,11 @@ def _other_readers() -> list:
     return [commonroad, argoverse2]
 
 
+def dataset_of(scenario: dict) -> str:
+    """The data set a ScenarioNet dict comes from (metadata 'dataset'; 'unknown' when absent)."""
+    return str(scenario.get("metadata", {}).get("dataset") or "unknown")
+
+
 def load_scenario_any(path: str | Path) -> dict:
     """The ScenarioNet dict of one input: a pickle, a CommonRoad .xml file or an Argoverse 2
     scenario folder."""
@@ -109,7 +115,8 @@ def load_worlds(data_dir: str | Path, *, cfg: Config, num_steps: int, max_scenes
         if max_scenes and scenes >= max_scenes:
             break
         try:
-            prep = sn.prepare_scenario(load_scenario_any(file), source=str(file))
+            raw = load_scenario_any(file)
+            prep = sn.prepare_scenario(raw, source=str(file))
         except (ValueError, KeyError, TypeError, IndexError, OSError, ImportError) as err:
             failures.append((str(file), f"{type(err).__name__}: {err}"))
             continue
@@ -123,7 +130,7 @@ def load_worlds(data_dir: str | Path, *, cfg: Config, num_steps: int, max_scenes
         scenes += 1
         for test in tests:
             try:
-                entries.append(_entry(prep, test, cfg))
+                entries.append(_entry(prep, test, cfg, dataset_of(raw)))
             except (ValueError, KeyError, TypeError, IndexError) as err:
                 failures.append((f"{file} (ego {test.ego_id})", f"{type(err).__name__}: {err}"))
     return entries, failures
@@ -144,25 +151,26 @@ def load_listed(list_file: str | Path, data_dir: str | Path, *, cfg: Config
     for name, items in by_input.items():
         file = Path(data_dir) / name
         try:
-            prep = sn.prepare_scenario(load_scenario_any(file), source=str(file))
+            raw = load_scenario_any(file)
+            prep = sn.prepare_scenario(raw, source=str(file))
             for item in items:
                 test = ego_tests.EgoTest(file=str(file), scenario_id=item["scenario_id"],
                                          ego_id=item["ego_id"], is_sdc=item["is_sdc"],
                                          t0=int(item["t0"]), steps=int(item["steps"]))
-                entries.append(_entry(prep, test, cfg))
+                entries.append(_entry(prep, test, cfg, dataset_of(raw)))
         except (ValueError, KeyError, TypeError, IndexError, OSError, ImportError) as err:
             failures.append((str(file), f"{type(err).__name__}: {err}"))
     return entries, failures
 
 
-def _entry(prep, test: ego_tests.EgoTest, cfg: Config) -> Entry:
+def _entry(prep, test: ego_tests.EgoTest, cfg: Config, source: str) -> Entry:
     world = world_builder.sim_scenario_from_scenarionet(
         prep, num_steps=test.steps, t0=test.t0, ego_id=test.ego_id, cfg=cfg.world,
         scene_cfg=cfg.scene, planner_cfg=cfg.planner, source=test.file)
     if not np.asarray(world.lane_on_route).any():
         raise ValueError("no lane along the ego's recorded future (off the mapped roads)")
     return Entry(test, world, ego_tests.scenario_tags(world, test.steps,
-                                                      scenario_id=test.scenario_id))
+                                                      scenario_id=test.scenario_id), source)
 
 
 def batches(entries, batch_size: int):
@@ -243,6 +251,7 @@ def test_record(entry: Entry, out: rollout.ClosedLoopOutput) -> dict:
     """JSON-ready result of one ego-test."""
     deviation = np.linalg.norm(out.ego[:, :2] - out.expert[:, :2], axis=-1)
     return {**entry.test.as_dict(), "type": entry.kind, "tags": list(entry.tags),
+            "source": entry.source,
             "score": float(out.score),
             "metrics": {k: float(v.value) if bool(v.valid) else None
                         for k, v in out.metrics.items()},
@@ -252,8 +261,8 @@ def test_record(entry: Entry, out: rollout.ClosedLoopOutput) -> dict:
 
 
 def aggregate(records: list[dict], *, reactive: bool) -> dict:
-    """Mean score (CL-NR or CL-R) with its 95 % bootstrap interval, the same per scenario type,
-    and each metric's mean over the tests where it is valid."""
+    """Mean score (CL-NR or CL-R) with its 95 % bootstrap interval, the same per scenario type
+    and per source data set, and each metric's mean over the tests where it is valid."""
     mode = "CL-R" if reactive else "CL-NR"
     scores = {r["test_id"]: r["score"] for r in records}
     overall = statistics.bootstrap_mean(list(scores.values()))
@@ -262,7 +271,9 @@ def aggregate(records: list[dict], *, reactive: bool) -> dict:
            f"{mode}_low": overall.low if records else None,
            f"{mode}_high": overall.high if records else None,
            "per_type": {t: iv.as_dict() for t, iv in statistics.grouped_means(
-               scores, {r["test_id"]: r["type"] for r in records}).items()}}
+               scores, {r["test_id"]: r["type"] for r in records}).items()},
+           "per_source": {s: iv.as_dict() for s, iv in statistics.grouped_means(
+               scores, {r["test_id"]: r["source"] for r in records}).items()}}
     for name in METRICS:
         values = [r["metrics"][name] for r in records if r["metrics"][name] is not None]
         out[name] = float(np.mean(values)) if values else None
@@ -346,6 +357,7 @@ def report_markdown(report: dict, mode: str, lane_half_width: float) -> str:
             f"strips of the map's widths ({lane_half_width} m half width where it has none) "
             "and road corridors. Intervals: 95 % bootstrap over tests.\n\n")
     return head + overall_table(report, mode) + "\n" + type_table(report) + "\n" + \
+        group_table(report, "per_source", "source") + "\n" + \
         comparison_table(report["comparisons"])
 
 
@@ -362,15 +374,22 @@ def overall_table(report: dict, mode: str) -> str:
 
 
 def type_table(report: dict) -> str:
+    order = ego_tests.TYPES.index
+    return group_table(report, "per_type", "scenario type", order=order)
+
+
+def group_table(report: dict, key: str, title: str, order=None) -> str:
+    """Markdown table of the summaries' `key` groups (per_type, per_source): tests and each
+    planner's mean [95 % CI] per group, groups sorted by `order` (a key function) or name."""
     names = list(report["planners"])
-    kinds = sorted({t for r in report["planners"].values() for t in r["summary"]["per_type"]},
-                   key=ego_tests.TYPES.index)
-    lines = ["| scenario type | tests | " + " | ".join(names) + " |",
+    groups = sorted({g for r in report["planners"].values() for g in r["summary"][key]},
+                    key=order)
+    lines = [f"| {title} | tests | " + " | ".join(names) + " |",
              "|" + "---|" * (len(names) + 2)]
-    for kind in kinds:
-        cells = [report["planners"][n]["summary"]["per_type"].get(kind) for n in names]
+    for group in groups:
+        cells = [report["planners"][n]["summary"][key].get(group) for n in names]
         count = next(c["n"] for c in cells if c)
-        lines.append(f"| {kind} | {count} | " + " | ".join(
+        lines.append(f"| {group} | {count} | " + " | ".join(
             _interval_text(c["mean"], c["low"], c["high"]) if c else "-" for c in cells) + " |")
     return "\n".join(lines) + "\n"
 

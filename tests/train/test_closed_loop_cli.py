@@ -48,12 +48,14 @@ def test_vehicles_as_egos_intervals_and_sharding(scenario_dir, tmp_path):
     assert summary["tests"] == 8 and summary["scenes"] == 2
     assert summary["CL-NR_low"] <= summary["CL-NR"] <= summary["CL-NR_high"]
     assert sum(t["n"] for t in summary["per_type"].values()) == 8
+    assert list(summary["per_source"]) == ["test"] and summary["per_source"]["test"]["n"] == 8
+    assert all(r["source"] == "test" for r in per_test)
     (comparison,) = one["comparisons"]
     assert (comparison["first"], comparison["second"]) == ("log_replay", "constant_velocity")
     assert comparison["verdict"] in ("tie", "log_replay better", "constant_velocity better")
     table = (tmp_path / "one" / "closed_loop.md").read_text()
     assert "8 ego-tests (egos: vehicles) from 2 scenes" in table and "[" in table
-    assert "| scenario type |" in table and "| log_replay - constant_velocity |" in table
+    assert "| scenario type |" in table and "| source | tests |" in table and "| log_replay - constant_velocity |" in table
 
     two = _run(scenario_dir, tmp_path / "two", "--cpu-devices", "2")
     assert two["planners"]["log_replay"]["summary"]["devices"] == 2
