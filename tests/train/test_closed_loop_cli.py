@@ -55,7 +55,8 @@ def test_vehicles_as_egos_intervals_and_sharding(scenario_dir, tmp_path):
     assert comparison["verdict"] in ("tie", "log_replay better", "constant_velocity better")
     table = (tmp_path / "one" / "closed_loop.md").read_text()
     assert "8 ego-tests (egos: vehicles) from 2 scenes" in table and "[" in table
-    assert "| scenario type |" in table and "| source | tests |" in table and "| log_replay - constant_velocity |" in table
+    assert "| scenario type |" in table and "| source | tests |" in table
+    assert "| log_replay - constant_velocity |" in table
 
     two = _run(scenario_dir, tmp_path / "two", "--cpu-devices", "2")
     assert two["planners"]["log_replay"]["summary"]["devices"] == 2
