@@ -63,3 +63,6 @@ class BaselineConfig:
     # proportion to the lanes).
     metric_lanes: int = 12
     metric_lookahead: float = 80.0
+    # ... and the first route_strip_length m of the centreline itself as lanes, so that a
+    # proposal driving past the scene's lanes along the route is on the drivable area.
+    route_strip_length: float = 150.0

@@ -363,3 +363,34 @@ def test_pdm_needs_a_plan_long_enough_to_track_over_the_scored_horizon():
     short = replace(CFG, **{"scene.future_steps": 45})
     with pytest.raises(ValueError, match="future_steps=45 must be >= .* = 51"):
         baselines.pdm_closed_plan(_road_scene(), cfg=short)
+
+
+def test_pdm_proposals_along_the_route_past_the_scene_lanes_are_drivable():
+    """At 25 m/s the 4 s proposals run past the scene's lanes (they end at x = 80 m); the
+    route centreline goes on, and following it is on the drivable area."""
+    scene = _road_scene(speed=25.0)
+    reach = float(np.asarray(scene.paths_valid[0]).sum()) * CFG.planner.path_spacing
+    assert reach > 120.0  # the path covers the proposals
+    result = _PDM(scene)
+    lanes = len(BASE.speed_fractions)
+    ends = np.asarray(result.simulated[:lanes, -1, 0])
+    assert ends[-1] + FRONT > LANE_END + 2.0  # the fastest leaves the scene lanes behind
+    np.testing.assert_array_equal(result.metrics["drivable_area_compliance"][:lanes], 1.0)
+    best = _chosen(result)
+    assert _offset_of(best) == 0.0
+    assert BASE.speed_fractions[best % lanes] == 1.0
+
+
+def test_centreline_strips_cover_the_path_every_metre_and_stop_at_its_end():
+    spacing = CFG.planner.path_spacing
+    path = _straight_path(0.0)
+    valid = np.arange(len(path)) * spacing < 60.0
+    line = baselines.Centreline(path=jnp.asarray(path), valid=jnp.asarray(valid), index=0,
+                                stop_station=0.0)
+    points, points_valid = baselines.centreline_strips(line, 50, spacing=spacing, length=150.0)
+    assert points.shape == (4, 50, 2) and points_valid.shape == (4, 50)
+    np.testing.assert_allclose(points[0, :, 0], np.arange(50.0), atol=1e-4)
+    np.testing.assert_allclose(points[1, 0], points[0, -1])  # rows share their end point
+    np.testing.assert_array_equal(np.asarray(points[..., 0])[np.asarray(points_valid)] < 60.0,
+                                  True)
+    assert int(points_valid.sum()) == 60 + 1  # 0 .. 59 m, the joint counted twice

@@ -18,7 +18,7 @@ from dtpp_jax.eval.baselines.idm import (AgentForecast, Centreline, IDMRollout, 
 from dtpp_jax.eval.baselines.path_geometry import (coarse_samples, lateral_profile, on_lanes,
                                                    path_pose, path_usable, project_on_path,
                                                    route_centreline, route_coverage)
-from dtpp_jax.eval.baselines.pdm import (PDMResult, forecast_objects, initial_ego_state,
+from dtpp_jax.eval.baselines.pdm import (PDMResult, centreline_strips, forecast_objects, initial_ego_state,
                                          pdm_closed_plan, pdm_proposal_grid, proposal_rollout,
                                          relative_progress, scene_metric_map, score_proposals,
                                          simulate_proposal)
@@ -29,4 +29,5 @@ __all__ = ["AgentForecast", "Centreline", "IDMRollout", "PDMResult", "Proposal",
            "leader_gap", "on_lanes", "path_pose", "path_usable", "pdm_closed_plan",
            "pdm_proposal_grid", "project_on_path", "proposal_rollout", "red_light_station",
            "relative_progress", "route_centreline", "route_coverage", "scene_metric_map",
+           "centreline_strips",
            "score_proposals", "simulate_proposal", "start_on_path", "target_speed_limit"]

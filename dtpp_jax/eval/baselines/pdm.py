@@ -120,12 +120,29 @@ def scene_metric_map(scene: Scene, line: Centreline, *, cfg: Config,
     chosen = jax.lax.top_k(-lane_gap, count)[1]
     lanes, lanes_valid = scene.lanes[chosen], scene.lanes_valid[chosen]
     lit = jnp.any((lanes[..., _TL_KNOWN] > 0.5) & lanes_valid[..., None], axis=(1, 2))
+    route, route_valid = centreline_strips(line, lanes.shape[1], spacing=cfg.planner.path_spacing,
+                                           length=baseline.route_strip_length)
+    lane_valid = jnp.concatenate([lanes_valid, route_valid])
     return MetricMap(
-        lane_centerlines=lanes[..., :2],
-        lane_half_widths=jnp.full(lanes_valid.shape, baseline.lane_half_width, jnp.float32),
-        lane_valid=lanes_valid, lane_in_intersection=lit,
+        lane_centerlines=jnp.concatenate([lanes[..., :2], route]),
+        lane_half_widths=jnp.full(lane_valid.shape, baseline.lane_half_width, jnp.float32),
+        lane_valid=lane_valid,
+        lane_in_intersection=jnp.concatenate([lit, jnp.zeros(route.shape[:1], bool)]),
         drivable_polygons=jnp.zeros((1, 4, 2), jnp.float32),
         drivable_polygons_valid=jnp.zeros((1, 4), bool))
+
+
+def centreline_strips(line: Centreline, points: int, *, spacing: float, length: float):
+    """The first `length` m of the centreline as lanes of the metrics' map, every metre:
+    (K, points, 2) ego-frame points and (K, points) validity, consecutive rows sharing their
+    end point. The scene's lanes reach about 50 m ahead; at highway speed the 4 s proposals
+    go 100 m and more along the route, which is drivable."""
+    stride = max(round(1.0 / spacing), 1)
+    count = -(-round(length) // (points - 1))
+    index = (jnp.arange(count)[:, None] * (points - 1) + jnp.arange(points)[None]) * stride
+    inside = index < line.path.shape[0]
+    index = jnp.minimum(index, line.path.shape[0] - 1)
+    return line.path[index, :2], line.valid[index] & inside
 
 
 def forecast_objects(forecast: AgentForecast, steps: int):
