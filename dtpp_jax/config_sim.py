@@ -121,7 +121,7 @@ class WorldConfig:
     lane_points: int = 512  # Q, whole lane centre lines (longer ones are resampled)
     max_successors: int = 8
     max_crosswalks: int = 32  # C
-    path_samples: int = 3000  # S_world: 300 m at 0.1 m, covers a 15 s rollout + horizon
+    path_samples: int = 6000  # S_world: 600 m at 0.1 m, a 15 s rollout at 30 m/s + 150 m
     route_points: int = 1200  # R, expert route centreline
     route_spacing_m: float = 0.5
     object_radius_m: float = 150.0

@@ -6,7 +6,7 @@ import pytest
 
 from shared_data import SCENARIONET_DIR, require
 from dtpp_jax.config import SceneConfig
-from dtpp_jax.config_sim import WorldConfig
+from dtpp_jax.config_sim import VehicleConfig, WorldConfig
 from dtpp_jax.data import scenario_arrays, scenario_format
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.sim import world as W
@@ -156,10 +156,14 @@ def test_truncation_is_counted_never_silent():
 
 def test_world_paths_start_at_ego_and_follow_the_lanes(synthetic_world):
     world = synthetic_world
-    assert world.paths.shape == (3, 3000, 4)
+    assert world.paths.shape == (3, 6000, 4)
     main_path = world.paths[0, world.paths_valid[0]]
-    assert len(main_path) == 3000  # extended past the builder's 120 m along 'main' -> 'next'
     rear = world.ego_log[H]
+    # Extended past the builder's 120 m along 'main' -> 'next', as far as 'next' goes (s = 400 m
+    # from BASE; the rear axle at t0 is 2 s of driving minus the axle offset past BASE).
+    assert 3000 < len(main_path) < 6000
+    rear_s = 2.0 * SPEED - VehicleConfig().rear_axle_to_center
+    np.testing.assert_allclose((main_path[-1, :2] - rear[:2]) @ AHEAD, 400.0 - rear_s, atol=1.0)
     np.testing.assert_allclose(main_path[0, :2], rear[:2], atol=0.05)
     # Beyond the join every sample lies on the lane centre line through the ego, heading YAW.
     rel = main_path[300:, :2] - rear[:2]
