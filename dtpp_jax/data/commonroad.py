@@ -22,6 +22,9 @@ scenario_format.normalise_scenario returns it):
   linear in the unwrapped angle), so positions, velocities and headings stay consistent.
   A track is valid from its first to its last state. Velocity vectors are the recorded speed
   along the heading, or finite differences of the positions where a state has no velocity.
+  NGSIM's jittering video-tracked states are first smoothed (STATE_SMOOTHING: a 2 s cubic
+  Savitzky-Golay filter of positions and headings, velocity = the smoothed positions'
+  derivative); `metadata['state_smoothing']` records the filter (None: as recorded).
   Sizes: rectangle length x width; circles (SinD pedestrians) their diameter. Types: car,
   truck, bus, taxi, priorityVehicle -> VEHICLE; bicycle, motorcycle -> CYCLIST (as
   ScenarioNet's nuScenes converter); pedestrian -> PEDESTRIAN; else OTHER. Drone recordings
@@ -55,6 +58,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import savgol_filter
 
 from dtpp_jax.data import boundaries
 from dtpp_jax.data.commonroad_xml import CommonRoadFormatError, Document, parse
@@ -62,6 +66,11 @@ from dtpp_jax.data.scenario_format import DRIVABLE_LANE_TYPES, normalise_scenari
 from dtpp_jax.geometry import wrap_angle
 
 GRID_DT = 0.1  # s
+# Savitzky-Golay smoothing of the recorded states per data set: (window s, polynomial order).
+# NGSIM's video-tracked positions jitter (the 95th percentile of |dv/dt| from consecutive
+# positions is about 10 m/s^2 on a Peachtree file, 2 m/s^2 on highD); a 2 s cubic window
+# keeps manoeuvres of a second and longer. The other sources are used as recorded.
+STATE_SMOOTHING = {"ngsim": (2.0, 3)}
 MAX_SPEED_SIGNS = ("274", "R2-1")  # max-speed sign ids (DEU/CHN/ZAM, USA); value in m/s
 FREEWAY_TYPES = ("interstate", "highway", "mainCarriageWay", "accessRamp", "exitRamp")
 VEHICLE_TYPES = ("car", "truck", "bus", "taxi", "priorityVehicle", "parkedVehicle")
@@ -98,9 +107,11 @@ def load_scenario(path: str | os.PathLike) -> dict:
     end = max((t[-1] for t in times), default=0.0)
     steps = int(np.floor((end - start) / GRID_DT + 1e-6)) + 1
     grid = start + GRID_DT * np.arange(steps)
-    tracks = {str(o.id): _track(o, t, grid, 1.5 * interval) for o, t in zip(doc.obstacles, times)}
-    features = _map_features(doc)
     dataset = dataset_of(doc)
+    smoothing = STATE_SMOOTHING.get(dataset)
+    tracks = {str(o.id): _track(o, t, grid, 1.5 * interval, smoothing)
+              for o, t in zip(doc.obstacles, times)}
+    features = _map_features(doc)
     scenario = {
         "id": doc.benchmark_id or Path(source).stem,
         "version": f"commonroad-{doc.version}",
@@ -115,7 +126,8 @@ def load_scenario(path: str | os.PathLike) -> dict:
             "source_format": f"commonroad-{doc.version}", "sample_rate": GRID_DT,
             "recording_id": recording_id(doc.benchmark_id or Path(source).stem),
             "time_step_declared_s": doc.time_step, "time_scale": scale,
-            "state_interval_s": interval, "track_length": steps},
+            "state_interval_s": interval, "track_length": steps,
+            "state_smoothing": None if smoothing is None else list(smoothing)},
     }
     return normalise_scenario(scenario, source=source)
 
@@ -172,10 +184,13 @@ def time_scale(doc: Document) -> int:
 # ----------------------------------------------------------------------------- tracks
 
 
-def _track(obstacle, seconds: np.ndarray, grid: np.ndarray, max_gap: float) -> dict:
-    xy, heading, velocity, valid = resample_states(
-        seconds, obstacle.xy, obstacle.heading, _velocities(obstacle, seconds), grid,
-        max_gap=max_gap)
+def _track(obstacle, seconds: np.ndarray, grid: np.ndarray, max_gap: float,
+           smoothing: tuple[float, int] | None = None) -> dict:
+    xy, heading, velocity = obstacle.xy, obstacle.heading, _velocities(obstacle, seconds)
+    if smoothing is not None:
+        xy, heading, velocity = smooth_states(seconds, xy, heading, velocity, *smoothing)
+    xy, heading, velocity, valid = resample_states(seconds, xy, heading, velocity, grid,
+                                                   max_gap=max_gap)
     steps = len(grid)
     position = np.concatenate([xy, np.zeros((steps, 1))], axis=1)
     state = {"position": position, "heading": heading, "velocity": velocity, "valid": valid,
@@ -204,6 +219,28 @@ def _velocities(obstacle, seconds: np.ndarray) -> np.ndarray:
     else:
         fallback = np.zeros_like(recorded)
     return np.where(np.isnan(obstacle.speed)[:, None], fallback, recorded)
+
+
+def smooth_states(times: np.ndarray, xy: np.ndarray, heading: np.ndarray, velocity: np.ndarray,
+                  window_s: float, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Savitzky-Golay smoothed states of one track (STATE_SMOOTHING).
+
+    Args: times (K,) s, evenly spaced; xy (K, 2) m; heading (K,) rad; velocity (K, 2) m/s.
+    Returns xy (K, 2), heading (K,) wrapped, velocity (K, 2) = the smoothed positions'
+    derivative, so that positions and velocities agree. A track shorter than the window, or
+    with uneven times, is returned as recorded.
+    """
+    if len(times) < 2:
+        return xy, heading, velocity
+    step = np.diff(times)
+    window = int(round(window_s / float(np.median(step)))) | 1  # odd
+    if len(times) < window or np.ptp(step) > 1e-3 * np.median(step):
+        return xy, heading, velocity
+    smooth = savgol_filter(xy, window, order, axis=0, mode="interp")
+    rate = savgol_filter(xy, window, order, deriv=1, delta=float(np.median(step)), axis=0,
+                         mode="interp")
+    angle = savgol_filter(np.unwrap(heading), window, order, mode="interp")
+    return smooth, wrap_angle(angle), rate
 
 
 def resample_states(times: np.ndarray, xy: np.ndarray, heading: np.ndarray,

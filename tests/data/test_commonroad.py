@@ -152,6 +152,41 @@ def test_tracks_are_continuous_and_move_at_their_recorded_speed(path, scale):
             assert np.median(np.abs(moved - speed)) < 0.1 * np.median(speed) + 0.3, track_id
 
 
+def test_smoothing_recovers_a_noisy_track_and_keeps_it_consistent():
+    times = np.arange(80) * 0.1
+    truth = np.stack([12.0 * times + 0.5 * times**2, 0.2 * times], axis=1)  # accelerating
+    rng = np.random.default_rng(0)
+    noisy = truth + rng.normal(0.0, 0.15, truth.shape)
+    heading = np.arctan2(0.2, 12.0 + times) + rng.normal(0.0, 0.05, times.shape)
+    xy, yaw, velocity = commonroad.smooth_states(times, noisy, heading, np.zeros_like(noisy),
+                                                 2.0, 3)
+    rms = lambda error: np.sqrt(np.mean(np.sum(error**2, axis=1)))  # noqa: E731
+    assert rms(xy - truth) < 0.5 * rms(noisy - truth)
+    true_velocity = np.stack([12.0 + times, np.full_like(times, 0.2)], axis=1)
+    assert np.median(np.linalg.norm(velocity - true_velocity, axis=1)) < 0.2
+    true_yaw = np.arctan2(0.2, 12.0 + times)
+    assert np.median(np.abs(yaw - true_yaw)) < 0.5 * np.median(np.abs(heading - true_yaw))
+    short = commonroad.smooth_states(times[:10], noisy[:10], heading[:10], noisy[:10], 2.0, 3)
+    np.testing.assert_array_equal(short[0], noisy[:10])  # shorter than the window: as recorded
+
+
+def test_ngsim_states_are_smoothed_near_the_recorded_positions():
+    path = require(NGSIM)
+    scenario = commonroad.load_scenario(path)
+    assert scenario["metadata"]["state_smoothing"] == [2.0, 3]
+    raw = {str(o.id): o for o in commonroad.parse(str(path)).obstacles}
+    jerky = []
+    for track_id, track in scenario["tracks"].items():
+        state, valid = track["state"], track["state"]["valid"]
+        if track["type"] != "VEHICLE" or valid.sum() < 40:
+            continue
+        # Within 0.5 m of the recorded positions (NGSIM's states lie on the 10 Hz grid).
+        assert np.abs(state["position"][valid, :2] - raw[track_id].xy).max() < 0.5, track_id
+        speed = np.linalg.norm(np.diff(state["position"][valid, :2], axis=0), axis=1) / 0.1
+        jerky.append(np.percentile(np.abs(np.diff(speed) / 0.1), 95))
+    assert jerky and np.median(jerky) < 4.0  # m/s^2; about 10 as recorded
+
+
 @pytest.mark.parametrize("path", [NGSIM, EXID, SIND])
 def test_lane_graph_matches_the_files_successor_links(path):
     root = ET.parse(require(path)).getroot()
