@@ -202,6 +202,33 @@ def test_idm_stops_at_a_red_light_ahead_and_not_for_green_or_one_it_is_in():
                  ) + FRONT < 30.0
 
 
+def _with_turning_light(scene, start, column):
+    """The scene plus a connector lit `column` that starts at x = start on y = 0, runs 4 m
+    along the road and turns off to the left at 60 degrees (a left turn beside a straight)."""
+    lanes, valid = np.array(scene.lanes), np.array(scene.lanes_valid)
+    free = int(np.flatnonzero(~valid[:, 0])[0])
+    s = np.linspace(0.0, 30.0, lanes.shape[1])
+    turn = np.radians(60.0)
+    lanes[free] = 0.0
+    lanes[free, :, 0] = start + np.minimum(s, 4.0) + np.maximum(s - 4.0, 0.0) * np.cos(turn)
+    lanes[free, :, 1] = np.maximum(s - 4.0, 0.0) * np.sin(turn)
+    lanes[free, :, 2] = np.where(s > 4.0, turn, 0.0)
+    lanes[free, :, column] = 1.0
+    valid[free] = True
+    return scene.replace(lanes=lanes, lanes_valid=valid)
+
+
+def test_a_red_connector_beside_the_green_one_the_path_follows_does_not_stop_it():
+    scene = _road_scene(speed=10.0)
+    free, _ = _IDM(scene)
+    straight_green = _with_light(scene, 30.0, 60.0, 3)
+    beside, _ = _IDM(_with_turning_light(straight_green, 30.0, 5))  # the left turn is red
+    np.testing.assert_allclose(beside, free, atol=1e-5)
+    # The straight connector red, the left turn beside it green: it stops at the line.
+    stopped, _ = _IDM(_with_turning_light(_with_light(scene, 30.0, 60.0, 5), 30.0, 3))
+    assert float(np.asarray(stopped[:, 0]).max()) + FRONT < 30.0
+
+
 def test_agent_types_map_the_one_hot_columns_to_the_metric_types():
     one_hot = jnp.asarray([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]], jnp.float32)
     np.testing.assert_array_equal(baselines.agent_types(one_hot), [0, 1, 2, 3])

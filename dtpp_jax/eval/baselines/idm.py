@@ -28,7 +28,7 @@ from dtpp_jax.scene import Scene
 from dtpp_jax.sim import geometry
 from dtpp_jax.sim.idm import idm_acceleration
 
-RED = 5  # tl_red column of scene.LANE_COLUMNS
+GREEN, RED = 3, 5  # tl_green, tl_red columns of scene.LANE_COLUMNS
 
 
 @struct.dataclass
@@ -99,18 +99,26 @@ def centreline(scene: Scene, *, cfg: Config,
 def red_light_station(scene: Scene, path, path_valid, *, cfg: Config,
                       baseline: BaselineConfig = BaselineConfig()):
     """() m: station on a path (S, 4) / (S,) where its first run of samples along red-lit
-    scene lanes starts, among runs starting ahead of the ego's front bumper (a run the ego is
-    already in does not stop it); idm.no_leader_gap when there is none. Samples are checked
+    scene lanes starts (one that the path follows for longer than any green-lit lane), among
+    runs starting ahead of the ego's front bumper (a run the ego is already in does not stop
+    it); idm.no_leader_gap when there is none. Samples are checked
     every route_check_stride over stop_line_lookahead m, so the line is found to within
     route_check_stride samples."""
     spacing = cfg.planner.path_spacing
     index, samples, checked = coarse_samples(path, path_valid, spacing=spacing,
                                              length=baseline.stop_line_lookahead,
                                              stride=baseline.route_check_stride)
-    red_points = scene.lanes_valid & (scene.lanes[..., RED] > 0.5)
-    red = on_lanes(samples, scene.lanes, red_points, match_distance=baseline.route_match_distance,
-                   match_heading=baseline.route_match_heading) & checked
-    run_start = red & ~jnp.concatenate([jnp.zeros((1,), bool), red[:-1]])
+    def along(column):
+        lit = scene.lanes_valid & (scene.lanes[..., column] > 0.5)
+        return on_lanes(samples, scene.lanes, lit, match_distance=baseline.route_match_distance,
+                        match_heading=baseline.route_match_heading)
+
+    red, green = along(RED) & checked, along(GREEN) & checked
+    # A junction's connectors from one approach lane start together (straight on green, the
+    # left turn beside it on red): a red run stops the path only where the path then follows
+    # the red connector for longer than a green one.
+    follows_red = _run_length(red) > _run_length(green)
+    run_start = red & ~jnp.concatenate([jnp.zeros((1,), bool), red[:-1]]) & follows_red
     station = index.astype(jnp.float32) * spacing
     ego_station, _, _ = project_on_path(jnp.zeros((1, 2), jnp.float32), path, path_valid,
                                         spacing=spacing)
@@ -118,6 +126,16 @@ def red_light_station(scene: Scene, path, path_valid, *, cfg: Config,
     front = ego_station[0] + vehicle.rear_axle_to_center + 0.5 * vehicle.length
     return jnp.min(jnp.where(run_start & (station > front), station,
                              jnp.float32(baseline.idm.no_leader_gap)))
+
+
+def _run_length(flags):
+    """(K,) int32: the number of consecutive True entries starting at each entry of (K,)."""
+    def step(after, flag):
+        here = jnp.where(flag, after + 1, 0)
+        return here, here
+
+    _, lengths = jax.lax.scan(step, jnp.int32(0), flags, reverse=True)
+    return lengths
 
 
 def forecast_agents(scene: Scene, line: Centreline, steps: int, *, cfg: Config
