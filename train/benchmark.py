@@ -9,7 +9,7 @@
     python -m train.closed_loop --tests configs/benchmarks/real_test.json --data ../shared/data \
         --planner ... --out runs/rt
 
-SUMO: the scenarios of a reserved seed (SUMO_TEST_SEED, SUMO_VAL_SEED) that training data
+SUMO: the scenarios of a reserved seed (shards.SUMO_TEST_SEED, SUMO_VAL_SEED) that training data
 never uses (train.make_data refuses them), balanced over the five network kinds (scenario i
 is kind i mod 5). Real: every recording whose id hashes into the test part of
 dtpp_jax.data.shards.split_of with REAL_TEST_FRACTION (the same split make_data applies, so
@@ -26,14 +26,11 @@ from collections import Counter
 from pathlib import Path
 
 import configs
-from dtpp_jax.data.shards import split_of
+from dtpp_jax.data.shards import (REAL_TEST_FRACTION, REAL_VAL_FRACTION, SUMO_TEST_SEED,
+                                  SUMO_VAL_SEED, split_of)
+from train import closed_loop, make_data
 
-SUMO_TEST_SEED = 1_000_000
-SUMO_VAL_SEED = 999_999
-RESERVED_SUMO_SEEDS = (SUMO_TEST_SEED, SUMO_VAL_SEED)
 SUMO_SPLITS = {"sumo-test": (SUMO_TEST_SEED, 100), "sumo-val": (SUMO_VAL_SEED, 50)}
-REAL_VAL_FRACTION = 0.1  # train.make_data's default
-REAL_TEST_FRACTION = 0.5
 LIST_FORMAT = 1
 
 
@@ -55,8 +52,6 @@ def build_sumo(split: str, out: str, *, num_scenarios: int | None = None,
 def build_real_list(data_dir: str, out: str, *, split: str = "test", max_egos: int = 16,
                     num_steps: int = 150) -> dict:
     """Select and write the real ego-tests of `split` under data_dir; returns the list."""
-    from train import closed_loop, make_data
-
     cfg = configs.load("cpu")
     root = Path(data_dir)
     files, foreign = [], []

@@ -7,7 +7,7 @@
     python -m train.make_data --source argoverse2 --input ../shared/data/argoverse2 --out data/av2
 
 Real sources (ScenarioNet, CommonRoad, Argoverse 2) put the recordings of the closed-loop
-benchmark's real-test split (train.benchmark.REAL_TEST_FRACTION) into a "test" split, so the
+benchmark's real-test split (dtpp_jax.data.shards.REAL_TEST_FRACTION) into a "test" split, so the
 train split never holds a test recording; SUMO refuses the benchmark's reserved seeds.
 Inputs that fail to load or convert are reported with the reason and skipped; the counts of
 kept and skipped inputs and samples go to the index (index.json) and to stdout.
@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dtpp_jax.config import PlannerConfig, SceneConfig
-from dtpp_jax.data.shards import ShardWriter
+from dtpp_jax.data.shards import REAL_TEST_FRACTION, RESERVED_SUMO_SEEDS, ShardWriter
 
 
 def nuplan_items(files: list[Path], writer: ShardWriter, scene_cfg: SceneConfig,
@@ -153,8 +153,6 @@ def ego_windows(prep, *, scene_cfg: SceneConfig, stride: int, min_future_steps: 
 
 
 def build(args: argparse.Namespace, extra: dict | None = None) -> dict:
-    from train.benchmark import REAL_TEST_FRACTION, RESERVED_SUMO_SEEDS
-
     if args.source == "sumo" and args.seed in RESERVED_SUMO_SEEDS:
         raise SystemExit(f"--seed {args.seed} is reserved for the benchmark's sumo-test / "
                          "sumo-val splits (python -m train.benchmark); choose another seed")

@@ -28,6 +28,14 @@ FORMAT_VERSION = 1
 
 
 SPLITS = ("train", "val", "test")
+# The closed-loop benchmark's splits (train.benchmark): SUMO seeds that training data never
+# uses, and the recording-hash fractions of real data (train.make_data writes the same split,
+# so real-test recordings never enter train).
+SUMO_TEST_SEED = 1_000_000
+SUMO_VAL_SEED = 999_999
+RESERVED_SUMO_SEEDS = (SUMO_TEST_SEED, SUMO_VAL_SEED)
+REAL_VAL_FRACTION = 0.1  # train.make_data's default
+REAL_TEST_FRACTION = 0.5
 
 
 def split_of(scene_id: str, val_fraction: float, test_fraction: float = 0.0) -> str:

@@ -28,7 +28,8 @@ def test_bad_fractions_are_rejected(val, test, tmp_path):
 
 
 def test_benchmark_real_split_matches_the_shard_split():
-    from train.benchmark import REAL_TEST_FRACTION, REAL_VAL_FRACTION, real_split
+    from dtpp_jax.data.shards import REAL_TEST_FRACTION, REAL_VAL_FRACTION
+    from train.benchmark import real_split
 
     assert all(real_split(i) == split_of(i, REAL_VAL_FRACTION, REAL_TEST_FRACTION)
                for i in IDS[:500])

@@ -282,10 +282,11 @@ def test_replayed_inputs_reproduce_the_planners_stored_plans():
     idm = make_planner("idm", cfg=CFG)
     world = make_world(road_scenario(lambda t: 10.0 + 2.0 * np.sin(0.5 * t), others=[(40.0, 6.0)]))
     out = jax.tree_util.tree_map(np.asarray, _simulate_with(idm, world))
+    plan_jit = jax.jit(idm)  # one compile; eager IDM runs op by op
     for step in (0, 20, 40):
         inputs = rollout.replay_inputs(world, out, step, scene_cfg=CFG.scene,
                                        planner_cfg=CFG.planner)
-        plan = idm(None, inputs, jax.random.PRNGKey(step)).plan
+        plan = plan_jit(None, inputs, jax.random.PRNGKey(step)).plan
         np.testing.assert_allclose(poses_from_frame(plan, out.ego[step, :3]),
                                    out.plans[step // rollout.PLAN_EVERY], atol=2e-3)
     assert rollout.departure_step(out, world) == int(np.argmax(np.sqrt(((
