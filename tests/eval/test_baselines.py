@@ -173,16 +173,22 @@ def test_idm_stops_behind_a_stopped_car_and_ignores_the_next_lane():
     np.testing.assert_allclose(beside, free, atol=1e-5)
 
 
-def _with_light(scene, start, end, column):
-    """The scene plus a lane along y = 0 from x = start to end whose light is `column` of
-    scene.LANE_COLUMNS (3 green, 5 red): an intersection connector ahead of the ego."""
+def _with_lit_lane(scene, points, column):
+    """The scene plus a lane of `points` (Q, 3) x, y, heading whose light is `column` of
+    scene.LANE_COLUMNS (3 green, 5 red): an intersection connector."""
     lanes, valid = np.array(scene.lanes), np.array(scene.lanes_valid)
     free = int(np.flatnonzero(~valid[:, 0])[0])
     lanes[free] = 0.0
-    lanes[free, :, 0] = np.linspace(start, end, lanes.shape[1])
+    lanes[free, :, :3] = points
     lanes[free, :, column] = 1.0
     valid[free] = True
     return scene.replace(lanes=lanes, lanes_valid=valid)
+
+
+def _with_light(scene, start, end, column):
+    """A lit connector along y = 0 from x = start to end, ahead of the ego."""
+    x = np.linspace(start, end, scene.lanes.shape[1])
+    return _with_lit_lane(scene, np.stack([x, 0 * x, 0 * x], axis=-1), column)
 
 
 def test_idm_stops_at_a_red_light_ahead_and_not_for_green_or_one_it_is_in():
@@ -205,17 +211,11 @@ def test_idm_stops_at_a_red_light_ahead_and_not_for_green_or_one_it_is_in():
 def _with_turning_light(scene, start, column):
     """The scene plus a connector lit `column` that starts at x = start on y = 0, runs 4 m
     along the road and turns off to the left at 60 degrees (a left turn beside a straight)."""
-    lanes, valid = np.array(scene.lanes), np.array(scene.lanes_valid)
-    free = int(np.flatnonzero(~valid[:, 0])[0])
-    s = np.linspace(0.0, 30.0, lanes.shape[1])
-    turn = np.radians(60.0)
-    lanes[free] = 0.0
-    lanes[free, :, 0] = start + np.minimum(s, 4.0) + np.maximum(s - 4.0, 0.0) * np.cos(turn)
-    lanes[free, :, 1] = np.maximum(s - 4.0, 0.0) * np.sin(turn)
-    lanes[free, :, 2] = np.where(s > 4.0, turn, 0.0)
-    lanes[free, :, column] = 1.0
-    valid[free] = True
-    return scene.replace(lanes=lanes, lanes_valid=valid)
+    s = np.linspace(0.0, 30.0, scene.lanes.shape[1])
+    turn, bent = np.radians(60.0), np.maximum(s - 4.0, 0.0)
+    points = np.stack([start + np.minimum(s, 4.0) + bent * np.cos(turn), bent * np.sin(turn),
+                       np.where(s > 4.0, turn, 0.0)], axis=-1)
+    return _with_lit_lane(scene, points, column)
 
 
 def test_a_red_connector_beside_the_green_one_the_path_follows_does_not_stop_it():
