@@ -232,13 +232,13 @@ def smooth_states(times: np.ndarray, xy: np.ndarray, heading: np.ndarray, veloci
     """
     if len(times) < 2:
         return xy, heading, velocity
-    step = np.diff(times)
-    window = int(round(window_s / float(np.median(step)))) | 1  # odd
-    if len(times) < window or np.ptp(step) > 1e-3 * np.median(step):
+    steps = np.diff(times)
+    dt = float(np.median(steps))
+    window = int(round(window_s / dt)) | 1  # odd
+    if len(times) < window or np.ptp(steps) > 1e-3 * dt:
         return xy, heading, velocity
     smooth = savgol_filter(xy, window, order, axis=0, mode="interp")
-    rate = savgol_filter(xy, window, order, deriv=1, delta=float(np.median(step)), axis=0,
-                         mode="interp")
+    rate = savgol_filter(xy, window, order, deriv=1, delta=dt, axis=0, mode="interp")
     angle = savgol_filter(np.unwrap(heading), window, order, mode="interp")
     return smooth, wrap_angle(angle), rate
 
