@@ -71,7 +71,7 @@ def main(argv=None) -> None:
     planners = args.planners.split(",")
     batches = [int(b) for b in args.batches.split(",")]
     worlds, distinct = full_length_worlds(args.data, cfg, args.steps, args.scenes)
-    params, origin = cli_common.planner_params(cfg, args.checkpoint, planners)
+    params, origin, cfg = cli_common.planner_params(cfg, args.checkpoint, planners)
     result = {"machine": machine(), "data": args.data, "distinct_scenes": distinct,
               "scenes": args.scenes, "steps": args.steps, "reactive": args.reactive,
               "xla": args.xla, "params": origin, "planners": {}}

@@ -38,7 +38,8 @@ from tqdm import tqdm
 from dtpp_jax.config import Config
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.eval import ego_tests, statistics
-from dtpp_jax.eval.planners import PLANNERS, make_planner
+from dtpp_jax.eval.planners import PLANNERS, make_planner, tpp_cost_weights
+from dtpp_jax.planner.plan import plan as dtpp_plan
 from dtpp_jax.sim import agent_paths, rollout, world as world_lib, world_builder
 from dtpp_jax.sim.metrics import METRICS
 from train.allocator import use_tcmalloc
@@ -48,6 +49,8 @@ from train.xla_options import (EVALUATION_PRESET, add_xla_argument, compiler_opt
                                set_cpu_devices)
 
 FIGURE_TESTS = 3  # worst tests plotted per planner
+FAILURE_TESTS = 2  # of them, failing tests drawn with the decision at the failing step
+TREE_PLANNERS = ("dtpp", "dtpp_no_prune", "tpp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,6 +304,7 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
         raise ValueError(f"unknown planner(s) {unknown}; expected some of {PLANNERS}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    params, origin, cfg = planner_params(cfg, checkpoint_dir, planners)
     if tests:
         entries, failures = load_listed(tests, data_dir, cfg=cfg)
     else:
@@ -311,13 +315,12 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
         print(f"skipped {file}: {reason}")
     if not entries:
         raise ValueError(f"{data_dir}: no usable ego-test ({len(failures)} skipped)")
-    params, origin = planner_params(cfg, checkpoint_dir, planners)
     mode = "CL-R" if reactive else "CL-NR"
     report = {"mode": mode, "data": str(data_dir), "params": origin,
               "ego": f"list {tests}" if tests else ego,
               "max_egos": max_egos, "fallback_lane_half_width_m": lane_half_width,
               "skipped": [{"file": f, "reason": r} for f, r in failures], "planners": {}}
-    figures = []
+    figures, failures_drawn = [], []
     for name in planners:
         records, timing, outputs = simulate_planner(name, cfg, params, entries,
                                                     reactive=reactive, batch_size=batch_size,
@@ -326,15 +329,26 @@ def closed_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, o
                                                 **timing}, "per_test": records}
         worst = sorted(range(len(records)), key=lambda i: records[i]["score"])[:FIGURE_TESTS]
         figures += [_figure_item(entries[i], outputs[i], name) for i in worst]
+        if not reactive:
+            failing = [i for i in worst if records[i]["score"] < 1.0][:FAILURE_TESTS]
+            failures_drawn += failure_items(name, cfg, params, [entries[i] for i in failing],
+                                            [outputs[i] for i in failing])
     scores = {name: {r["test_id"]: r["score"] for r in result["per_test"]}
               for name, result in report["planners"].items()}
     report["comparisons"] = [c.as_dict() for c in statistics.all_comparisons(scores)]
     (out_dir / "closed_loop.json").write_text(json.dumps(report, indent=2))
     markdown = report_markdown(report, mode, lane_half_width)
-    (out_dir / "closed_loop.md").write_text(markdown + "\n![rollouts](rollouts.png)\n")
-    from dtpp_jax.eval.plots import save_rollout_figure
+    from dtpp_jax.eval.plots import save_failure_figure, save_rollout_figure
 
     save_rollout_figure(out_dir / "rollouts.png", figures, columns=FIGURE_TESTS)
+    markdown_figures = "\n![rollouts](rollouts.png)\n"
+    if failures_drawn:
+        save_failure_figure(out_dir / "failures.png", failures_drawn)
+        markdown_figures += ("\nThe worst failing tests at the step where the ego first left "
+                             "the expert route by more than 2 m (else where it was farthest "
+                             "from it), with what the planner saw and chose there:\n\n"
+                             "![failures](failures.png)\n")
+    (out_dir / "closed_loop.md").write_text(markdown + markdown_figures)
     print(markdown)
     return report
 
@@ -346,6 +360,34 @@ def _figure_item(entry: Entry, out: rollout.ClosedLoopOutput, planner: str) -> d
             "lanes_valid": np.asarray(world.lanes_valid),
             "title": f"{planner}: {entry.test.test_id[:34]} ({entry.kind}) "
                      f"score {float(out.score):.2f}"}
+
+
+def failure_items(name: str, cfg: Config, params, entries, outputs) -> list[dict]:
+    """save_failure_figure items for non-reactive rollouts: each test's rollout with its
+    departure step (sim.rollout.departure_step) and the planner's decision there, replanned
+    from the rebuilt input (sim.rollout.replay_inputs); the tree planners add their tree."""
+    if not entries:
+        return []
+    tree = name in TREE_PLANNERS
+    if tree:
+        decide = jax.jit(lambda p, inputs, key: dtpp_plan(
+            p, inputs.scene, cfg=cfg, key=key, prune=name != "dtpp_no_prune",
+            weights_override=tpp_cost_weights(cfg=cfg.model) if name == "tpp" else None,
+            previous_plan=inputs.previous_plan, previous_valid=inputs.previous_valid))
+    else:
+        decide = jax.jit(make_planner(name, cfg=cfg))
+    items = []
+    for entry, out in zip(entries, outputs):
+        world = entry.world
+        step = rollout.departure_step(out, world)
+        inputs = rollout.replay_inputs(world, out, step, scene_cfg=cfg.scene,
+                                       planner_cfg=cfg.planner)
+        decision = jax.device_get(decide(params, inputs, jax.random.PRNGKey(step)))
+        route = np.asarray(world.route)[np.asarray(world.route_valid)]
+        items.append({**_figure_item(entry, out, name), "step": step, "route": route,
+                      "scene": jax.device_get(inputs.scene), "plan": decision.plan,
+                      "output": decision if tree else None})
+    return items
 
 
 def report_markdown(report: dict, mode: str, lane_half_width: float) -> str:

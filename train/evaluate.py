@@ -19,14 +19,13 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from dtpp_jax import model
 from dtpp_jax.config import Config
 from dtpp_jax.data import shards
 from dtpp_jax.eval import open_loop_eval
 from dtpp_jax.eval.planners import PLANNERS, make_planner
 from train.allocator import use_tcmalloc
-from train.cli_common import (NEEDS_PARAMS, add_config_arguments, add_ego_arguments,
-                              config_from_args, load_params)
+from train.cli_common import (add_config_arguments, add_ego_arguments,
+                              config_from_args, planner_params)
 from train.closed_loop import closed_loop_report
 from train.xla_options import EVALUATION_PRESET, add_xla_argument, compiler_options
 
@@ -103,14 +102,10 @@ def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out
     xla: the train.xla_options compiler-option preset of the planners' jit."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    params, origin, cfg = planner_params(cfg, checkpoint_dir, planners)
     dataset = shards.load_split(data_dir, split, scene_cfg=cfg.scene)
-    params = None
-    if checkpoint_dir and any(p in NEEDS_PARAMS for p in planners):
-        params, cfg = load_params(checkpoint_dir, cfg)
     results = {}
     for name in planners:
-        if name in NEEDS_PARAMS and params is None:
-            params = model.init_params(jax.random.PRNGKey(cfg.seed), cfg)
         results[name] = open_loop_metrics(name, cfg, params, dataset, batch_size=batch_size,
                                           xla=xla)
     (out_dir / "open_loop.json").write_text(json.dumps(results, indent=2, default=float))
@@ -119,7 +114,7 @@ def open_loop_report(cfg: Config, checkpoint_dir: str | None, data_dir: str, out
     table = markdown_table([r["summary"] for r in results.values()], columns)
     lines = [f"# dtpp-jax evaluation ({split} split of {data_dir})", "",
              "Open loop (ego follows the log; errors in m / rad; score: nuPlan OLS in [0, 1]).",
-             "", table]
+             f"DTPP parameters: {origin}.", "", table]
     if params is not None:
         tree_figures(cfg, params, dataset, out_dir / "trees.png", xla=xla)
         lines += ["", "![planned trees](trees.png)"]

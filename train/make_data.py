@@ -8,7 +8,9 @@
 
 Real sources (ScenarioNet, CommonRoad, Argoverse 2) put the recordings of the closed-loop
 benchmark's real-test split (dtpp_jax.data.shards.REAL_TEST_FRACTION) into a "test" split, so the
-train split never holds a test recording; SUMO refuses the benchmark's reserved seeds.
+train split never holds a test recording; SUMO refuses the benchmark's reserved seeds. A
+ScenarioNet folder that the SUMO generator wrote (its index.json names the dataset "sumo") is
+simulated traffic: it gets no test split, as with --source sumo.
 Inputs that fail to load or convert are reported with the reason and skipped; the counts of
 kept and skipped inputs and samples go to the index (index.json) and to stdout.
 
@@ -25,6 +27,7 @@ leave few samples; the 3 s stage-1 label needs 3 s, unobserved later steps are m
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Iterator
@@ -152,12 +155,23 @@ def ego_windows(prep, *, scene_cfg: SceneConfig, stride: int, min_future_steps: 
     return windows
 
 
+def is_sumo_folder(folder) -> bool:
+    """True for a folder that dtpp_jax.data.sumo.generate_scenarios wrote (its index.json
+    names the dataset "sumo"): simulated traffic, which no real-test split holds out."""
+    index = Path(folder or "") / "index.json"
+    try:
+        return json.loads(index.read_text()).get("dataset") == "sumo"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def build(args: argparse.Namespace, extra: dict | None = None) -> dict:
     if args.source == "sumo" and args.seed in RESERVED_SUMO_SEEDS:
         raise SystemExit(f"--seed {args.seed} is reserved for the benchmark's sumo-test / "
                          "sumo-val splits (python -m train.benchmark); choose another seed")
     # Real recordings of the benchmark's real-test split go to "test", never to "train".
-    real = args.source in ("scenarionet",) + RECORDED_SOURCES
+    real = args.source in RECORDED_SOURCES or (
+        args.source == "scenarionet" and not is_sumo_folder(args.input))
     test_fraction = REAL_TEST_FRACTION if real else 0.0
     scene_cfg, planner_cfg = SceneConfig(), PlannerConfig()
     writer = ShardWriter(args.out, scene_cfg=scene_cfg, shard_size=args.shard_size,

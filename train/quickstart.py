@@ -8,7 +8,9 @@
 3. evaluates the trained planner on the held-out scenes against the baselines: open loop on
    their samples, and closed loop (non-reactive, nuPlan's CL-NR metrics) on the held-out
    scenarios themselves (the ones whose scene id falls in the validation split);
-4. writes report.md (metrics tables) with plots of planned trees, rollouts and training curves.
+4. writes report.md (metrics tables) with plots of planned trees, rollouts and training curves;
+   when the repository ships a trained planner (checkpoints/dtpp-cpu), its closed loop on the
+   same held-out scenarios sits beside the fresh one.
 """
 from __future__ import annotations
 
@@ -95,6 +97,23 @@ def closed_loop_section(cfg, checkpoint: Path | None, scenarios: Path, shards_di
     return report, lines
 
 
+def shipped_section(cfg, scenarios: Path, shards_dir: Path, workdir: Path) -> list[str]:
+    """Markdown lines: the shipped checkpoint (train.export.SHIPPED) on the same held-out
+    scenarios, closed loop, beside the freshly trained planner; empty when none is shipped."""
+    from train.export import SHIPPED, TRAINING_FILE, is_exported
+
+    if not is_exported(SHIPPED):
+        return []
+    training = json.loads((SHIPPED / TRAINING_FILE).read_text()) \
+        if (SHIPPED / TRAINING_FILE).is_file() else {}
+    _, lines = closed_loop_section(cfg, SHIPPED, scenarios, shards_dir,
+                                   workdir / "closed_loop_shipped", ("dtpp",))
+    lines[1] = "## The shipped checkpoint on the same held-out scenarios (CL-NR)"
+    note = training.get("note", "")
+    return lines[:2] + ["", f"`{SHIPPED.parent.name}/{SHIPPED.name}`, trained for "
+                        f"{training.get('step', '?')} steps. {note}".rstrip()] + lines[2:]
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -125,6 +144,7 @@ def main(argv=None) -> None:
         closed, lines = closed_loop_section(
             cfg, workdir / "train", scenarios, data_dir, workdir / "closed_loop",
             ("dtpp", "constant_velocity", "idm", "pdm_closed", "log_replay"))
+        lines += shipped_section(cfg, scenarios, data_dir, workdir)
         with open(workdir / "report.md", "a") as f:
             f.write("\n".join(lines) + "\n")
     else:

@@ -225,7 +225,7 @@ def train(cfg: Config, data_dir: str, workdir: str, *, val_dir: str | None = Non
     maybe_init_distributed()
     workdir_path = Path(workdir)
     workdir_path.mkdir(parents=True, exist_ok=True)
-    train_set = shards.load_split(data_dir, "train", scene_cfg=cfg.scene)
+    train_set = shards.load_splits(data_dir, "train", scene_cfg=cfg.scene)
     val_set = _load_val(val_dir or data_dir, cfg)
     batch_size = cfg.optim.batch_size
     mesh = data_mesh()
@@ -331,7 +331,7 @@ class TrainingProgress:
 
 def _load_val(directory: str, cfg: Config):
     try:
-        return shards.load_split(directory, "val", scene_cfg=cfg.scene)
+        return shards.load_splits(directory, "val", scene_cfg=cfg.scene)
     except ValueError as err:
         if "no samples in split" in str(err):
             print(f"note: {directory} has no validation split; skipping validation")
@@ -369,8 +369,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", required=True, help="preset name or configs/<name>.py")
-    parser.add_argument("--data", required=True, help="data set folder (train.make_data)")
-    parser.add_argument("--val", help="validation data set folder (default: --data's val split)")
+    parser.add_argument("--data", required=True,
+                        help="data set folder(s) (train.make_data), comma-separated to train on "
+                        "their union")
+    parser.add_argument("--val", help="validation data set folder(s) (default: the val splits "
+                        "of --data)")
     parser.add_argument("--workdir", required=True)
     parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     parser.add_argument("--steps", type=int, default=0)

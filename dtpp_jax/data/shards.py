@@ -189,6 +189,41 @@ def load_split(directory: str | os.PathLike, split: str = "train", *,
     return ShardDataset(samples=_unflatten(merged), scene_ids=np.concatenate(ids), index=index)
 
 
+def load_splits(directories, split: str = "train", *,
+                scene_cfg: SceneConfig | None = None) -> ShardDataset:
+    """One ShardDataset of `split` from several data set directories (a list, or one string
+    of comma-separated folders), concatenated in the order given. A directory without samples
+    in `split` adds none; an error when none of them has any. The index holds each
+    directory's index under "sources" (keyed by folder) and the summed sample counts."""
+    if isinstance(directories, (str, os.PathLike)):
+        directories = [d for d in str(directories).split(",") if d]
+    loaded, empty = {}, []
+    for directory in directories:
+        try:
+            loaded[str(directory)] = load_split(directory, split, scene_cfg=scene_cfg)
+        except ValueError as err:
+            if "no samples in split" not in str(err):
+                raise
+            empty.append(str(directory))
+    if not loaded:
+        raise ValueError(f"{', '.join(map(str, directories))}: no samples in split {split!r}")
+    if len(loaded) == 1 and not empty:
+        return next(iter(loaded.values()))
+    parts = list(loaded.values())
+    samples = _concatenate([p.samples for p in parts])
+    counts = {name: int(len(part)) for name, part in loaded.items()}
+    index = {"sources": {name: part.index for name, part in loaded.items()},
+             "split_counts": counts, "empty": empty, "samples": {split: sum(counts.values())}}
+    return ShardDataset(samples=samples, scene_ids=np.concatenate([p.scene_ids for p in parts]),
+                        index=index)
+
+
+def _concatenate(samples: list[Sample]) -> Sample:
+    """Concatenate Samples along their leading axis with numpy (no device arrays)."""
+    flat = [_flatten(s) for s in samples]
+    return _unflatten({k: np.concatenate([f[k] for f in flat]) for k in flat[0]})
+
+
 def take(dataset_or_samples, indices: np.ndarray) -> Sample:
     """Gather a batch of samples by index: (B,) -> Sample with leading [B]."""
     import jax

@@ -75,3 +75,25 @@ def test_clear_errors_for_wrong_directories_and_shapes(tmp_path, samples):
     (tmp_path / "index.json").write_text(json.dumps(index))
     with pytest.raises(ValueError, match="the index says"):
         shards.load_split(tmp_path, index["shards"][0]["split"])
+
+
+def test_several_folders_load_as_their_union_in_order(tmp_path, samples):
+    first, second = tmp_path / "a", tmp_path / "b"
+    _write(first, samples[:4])
+    _write(second, samples[4:])
+    a, b = shards.load_split(first, "train"), shards.load_split(second, "train")
+    union = shards.load_splits(f"{first},{second}", "train")
+    assert len(union) == len(a) + len(b)
+    assert list(union.scene_ids) == list(a.scene_ids) + list(b.scene_ids)
+    np.testing.assert_array_equal(union.samples.scene.ego_past,
+                                  np.concatenate([a.samples.scene.ego_past,
+                                                  b.samples.scene.ego_past]))
+    assert union.index["split_counts"] == {str(first): len(a), str(second): len(b)}
+    # A folder with no samples of the split adds none; with none at all it is an error.
+    only_train = tmp_path / "c"
+    items = [("scene-x", "synthetic", samples[0])]
+    shards.write_dataset(items, only_train, shard_size=4, val_fraction=0.0)
+    assert len(shards.load_splits([only_train, first], "val")) == len(
+        shards.load_split(first, "val"))
+    with pytest.raises(ValueError, match="no samples in split 'val'"):
+        shards.load_splits([only_train], "val")

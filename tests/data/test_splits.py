@@ -33,3 +33,17 @@ def test_benchmark_real_split_matches_the_shard_split():
 
     assert all(real_split(i) == split_of(i, REAL_VAL_FRACTION, REAL_TEST_FRACTION)
                for i in IDS[:500])
+
+
+def test_only_generated_sumo_folders_skip_the_real_test_split(tmp_path):
+    import json
+
+    from train.make_data import is_sumo_folder
+
+    assert not is_sumo_folder(tmp_path) and not is_sumo_folder(None)
+    (tmp_path / "index.json").write_text(json.dumps({"dataset": "waymo"}))
+    assert not is_sumo_folder(tmp_path)
+    (tmp_path / "index.json").write_text(json.dumps({"dataset": "sumo", "scenarios": []}))
+    assert is_sumo_folder(tmp_path)
+    (tmp_path / "index.json").write_text("{truncated")
+    assert not is_sumo_folder(tmp_path)

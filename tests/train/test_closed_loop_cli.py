@@ -87,3 +87,31 @@ def test_benchmark_list_runs_exactly_its_tests(scenario_dir, tmp_path):
     path.write_text("[]")
     with pytest.raises(ValueError, match="not a benchmark list"):
         closed_loop.load_listed(path, scenario_dir, cfg=configs.load("tiny"))
+
+
+def test_failing_tests_are_drawn_with_the_decision_at_the_departure_step(scenario_dir,
+                                                                        tmp_path):
+    import configs
+    import numpy as np
+    from dtpp_jax import model
+    from dtpp_jax.sim import rollout
+    from train import closed_loop
+    import jax
+
+    cfg = configs.load("tiny")
+    entries, _ = closed_loop.load_worlds(scenario_dir, cfg=cfg, num_steps=40, ego="sdc")
+    params = model.init_params(jax.random.PRNGKey(0), cfg)
+    _, _, outputs = closed_loop.simulate_planner("dtpp", cfg, params, entries[:1],
+                                                 reactive=False, batch_size=1)
+    (item,) = closed_loop.failure_items("dtpp", cfg, params, entries[:1], [outputs[0]])
+    assert item["step"] == rollout.departure_step(outputs[0], entries[0].world)
+    assert 0 <= item["step"] < 40 and item["plan"].shape == (cfg.scene.future_steps, 3)
+    assert np.all(np.isfinite(item["plan"])) and item["output"] is not None
+    assert item["route"].shape[1] == 2 and len(item["route"]) > 0
+    (cv,) = closed_loop.failure_items("constant_velocity", cfg, None, entries[:1],
+                                      [outputs[0]])
+    assert cv["output"] is None and np.all(np.isfinite(cv["plan"]))
+    from dtpp_jax.eval.plots import save_failure_figure
+
+    save_failure_figure(tmp_path / "failures.png", [item, cv])
+    assert (tmp_path / "failures.png").stat().st_size > 10_000

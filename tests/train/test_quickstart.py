@@ -36,6 +36,8 @@ def test_held_out_scenarios_are_the_validation_scenes(sumo_set):
     val = shards.load_split(out, "val") if shards.read_index(out)["samples"]["val"] else None
     assert ids == (set(np.unique(val.scene_ids)) if val is not None else set())
     assert len(held_out) < len(list(scenarios.rglob("*.pkl")))
+    # Simulated traffic: every scene that is not held out trains (no real-test share).
+    assert shards.read_index(out)["samples"]["test"] == 0
 
 
 def test_closed_loop_section_reports_the_held_out_scenes(sumo_set, tmp_path):
@@ -64,3 +66,25 @@ def test_closed_loop_section_reports_failures_instead_of_raising(sumo_set, tmp_p
         configs.load("tiny"), None, bad, out, tmp_path / "cl", ("constant_velocity",))
     assert report["planners"] == {} and report["error"]
     assert any("unreadable, skipped" in line for line in lines) or not held_out
+
+
+def test_shipped_checkpoint_is_reported_beside_the_fresh_one(sumo_set, tmp_path, monkeypatch):
+    import jax
+    from dtpp_jax import model
+    from train import export
+
+    scenarios, out = sumo_set
+    if not quickstart.held_out_scenarios(scenarios, out)[0]:
+        pytest.skip("this seed put no scenario in the validation split")
+    cfg = configs.load("tiny")
+    monkeypatch.setattr(export, "SHIPPED", tmp_path / "absent")
+    assert quickstart.shipped_section(cfg, scenarios, out, tmp_path) == []
+    shipped = tmp_path / "shipped"
+    export.export(model.init_params(jax.random.PRNGKey(1), cfg), cfg, shipped,
+                  {"step": 12, "note": "a test export."})
+    monkeypatch.setattr(export, "SHIPPED", shipped)
+    lines = quickstart.shipped_section(cfg, scenarios, out, tmp_path)
+    assert lines[1].startswith("## The shipped checkpoint")
+    assert any("trained for 12 steps. a test export." in line for line in lines)
+    assert any(line.startswith("| dtpp |") for line in lines)
+    assert (tmp_path / "closed_loop_shipped" / "closed_loop.json").exists()
