@@ -3,6 +3,9 @@
     python -m train.train --config configs/cpu.py --data data/sumo --workdir runs/cpu \
         [--val DIR] [--steps N] [--resume] [--set model.dim=64 --set optim.learning_rate=1e-3]
 
+--data takes one data set folder (train.make_data) or several, comma-separated: training
+runs on the union of their train splits and validates on the union of their val splits.
+
 Writes to the workdir: metrics.jsonl (one JSON object per logged step, "split" train/val),
 checkpoints/ (orbax, atomic, with the config and data index), curves.png, and TensorBoard
 event files when tensorboardX is installed. Runs data-parallel over all local devices

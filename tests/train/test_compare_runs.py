@@ -54,3 +54,19 @@ def test_runs_of_different_modes_or_without_shared_tests_are_refused(tmp_path):
         compare_runs.merge_runs([compare_runs.load_run(nr), compare_runs.load_run(other)])
     with pytest.raises(FileNotFoundError, match="no closed_loop.json"):
         compare_runs.load_run(tmp_path)
+
+
+def test_score_curve_puts_every_point_and_baseline_on_the_same_tests(tmp_path):
+    from train import score_curve
+
+    early = _run(tmp_path, "m30", "CL-NR", {"dtpp": {"s/1": 0.0, "s/2": 0.0, "s/3": 1.0}})
+    late = _run(tmp_path, "m60", "CL-NR", {"dtpp": {"s/1": 1.0, "s/2": 1.0, "s/3": 1.0}})
+    base = _run(tmp_path, "base", "CL-NR", {"idm": {"s/1": 1.0, "s/2": 0.0, "s/9": 0.0}})
+    out = tmp_path / "curve"
+    score_curve.main(["--point", f"60={late}", "--point", f"30={early}", "--baselines", str(base),
+                      "--out", str(out)])
+    table = out.with_suffix(".md").read_text()
+    assert "| 30 | 0.000 [" in table and "| 60 | 1.000 [" in table
+    assert table.index("| 30 |") < table.index("| 60 |")
+    assert "| (idm) | 0.500 [" in table and "2 ego-tests" in table
+    assert out.with_suffix(".png").stat().st_size > 5_000
