@@ -127,6 +127,10 @@ class WorldConfig:
     object_radius_m: float = 150.0
     map_radius_m: float = 100.0  # 80 m scene radius + room for the ego to leave its log
     route_lookahead_steps: int = 80  # route lanes: matched up to this far past the window
+    # Reference paths must follow the expert's route: within this of its driven line over
+    # their first route_path_check_m (sim.world_paths.route_following_paths; 0 = off).
+    route_path_tolerance_m: float = 4.5
+    route_path_check_m: float = 80.0
     max_drivable_polygons: int = 1024  # G road-corridor quads (the shared scenes need <= 813)
     corridor_spacing_m: float = 2.0  # lane samples of the corridors, at most this far apart
     corridor_cap_m: float = 5.0  # the widest a corridor reaches either side of its lane

@@ -6,7 +6,8 @@
 Layout of an exported folder:
   params.msgpack   the model parameters (flax.serialization msgpack of numpy arrays, f32)
   config.json      the full Config they were trained with (dtpp_jax.config.to_dict)
-  training.json    step, the training command, the data folders and their sample counts
+  training.json    step, minutes, the training command, the data folders and their sample
+                   counts
 
 `train.evaluate` and `train.closed_loop` read such a folder wherever they read a training
 workdir (`--checkpoint`); with no `--checkpoint` the DTPP planners use SHIPPED, and say so.
@@ -93,10 +94,20 @@ def main(argv=None) -> None:
     training = {"step": checkpoint.latest_step(checkpoint.manager(folder)),
                 "command": args.command, "data": args.data.split(",") if args.data else [],
                 "data_index_samples": _sample_counts(record.get("data_index", {})),
+                "minutes": training_minutes(Path(args.workdir) / "metrics.jsonl"),
                 "note": args.note}
     out = export(params, cfg, args.out, training)
     size = sum(f.stat().st_size for f in out.iterdir())
     print(f"exported step {training['step']} of {args.workdir} to {out} ({size / 1e6:.1f} MB)")
+
+
+def training_minutes(metrics_path: Path) -> float | None:
+    """Wall minutes from the first to the last row of a training metrics.jsonl (None when
+    absent): the training time, without the compilation before the first logged step."""
+    if not metrics_path.is_file():
+        return None
+    times = [json.loads(line)["time"] for line in metrics_path.read_text().splitlines() if line]
+    return round((max(times) - min(times)) / 60.0, 1) if times else None
 
 
 def _sample_counts(index: dict) -> dict:

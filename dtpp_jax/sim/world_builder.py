@@ -16,7 +16,7 @@ from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.geometry import vectors_to_frame, wrap_angle
 from dtpp_jax.sim import drivable_map
 from dtpp_jax.sim.world import NO_LANE, SimScenario
-from dtpp_jax.sim.world_paths import expert_route, world_reference_paths
+from dtpp_jax.sim.world_paths import expert_route, route_following_paths, world_reference_paths
 
 MIN_EGO_BOX_M = 0.5  # a recorded ego box smaller than this in length or width is not used
 
@@ -71,6 +71,9 @@ def sim_scenario_from_scenarionet(scenario: Mapping | sn.PreparedScenario, *, nu
     pose = np.array([*(rear[t0] - origin), wrap_angle(tracks.heading[ego, t0])])
     ref = world_reference_paths(prep, tracks, ego, t0, pose, origin, route_lanes, cfg, scene_cfg,
                                 planner_cfg)
+    ref = route_following_paths(ref, driven - origin, tolerance_m=cfg.route_path_tolerance_m,
+                                check_m=cfg.route_path_check_m,
+                                spacing=float(planner_cfg.path_spacing))
     route, route_valid, route_cut = expert_route(ego_part["ego_log"], ego_part["ego_valid"],
                                                  pre, cfg)
     world = SimScenario(

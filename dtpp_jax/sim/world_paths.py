@@ -63,6 +63,52 @@ def world_reference_paths(prep, tracks, ego: int, t0: int, pose: np.ndarray, ori
                        length_m=(out_valid.sum(axis=1) - 1).clip(0) * np.float32(spacing))
 
 
+def route_following_paths(ref: paths.ReferencePaths, driven: np.ndarray, *, tolerance_m: float,
+                          check_m: float, spacing: float) -> paths.ReferencePaths:
+    """Keep the reference paths that follow the expert's route, as nuPlan's paths stay in
+    the route's roadblocks: a path whose first `check_m` m (sampled every metre) come more
+    than `tolerance_m` from the expert's driven polyline `driven` (N, 2), world frame, is
+    dropped (a turn off the route); parallel lanes (a lane change) stay within it. Samples
+    beyond the driven polyline's end are not checked. The kept paths move to the front in
+    their order; when none follows (or tolerance_m <= 0, or the expert hardly moved), every
+    path is kept."""
+    if tolerance_m <= 0 or len(driven) < 2 or np.linalg.norm(driven[-1] - driven[0]) < 1.0:
+        return ref
+    step = max(int(round(1.0 / spacing)), 1)
+    keep = []
+    for p in range(ref.paths.shape[0]):
+        xy = ref.paths[p, ref.valid[p], :2].astype(np.float64)
+        if len(xy) == 0:
+            continue
+        samples = xy[: int(check_m / spacing) + 1: step]
+        distance, beyond = _to_polyline(samples, driven)
+        if np.all(distance[~beyond] <= tolerance_m):
+            keep.append(p)
+    if not keep:
+        return ref
+    order = keep + [p for p in range(ref.paths.shape[0]) if p not in keep]
+    valid = ref.valid[order] & np.isin(order, keep)[:, None]
+    kept = valid.any(axis=1)
+    return ref.replace(
+        paths=np.where(valid[..., None], ref.paths[order], 0.0).astype(ref.paths.dtype),
+        valid=valid, cost=np.where(kept, ref.cost[order], np.inf).astype(ref.cost.dtype),
+        length_m=np.where(kept, ref.length_m[order], 0.0).astype(ref.length_m.dtype))
+
+
+def _to_polyline(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) distance of each point (M, 2) to a polyline (N, 2) and (M,) whether its nearest
+    point is the polyline's far end (the point lies beyond it)."""
+    start, delta = line[:-1], np.diff(line, axis=0)
+    squared = np.maximum(np.sum(delta ** 2, axis=1), 1e-12)
+    t = np.clip(np.einsum("mnk,nk->mn", points[:, None] - start[None], delta) / squared, 0.0, 1.0)
+    nearest = start[None] + t[..., None] * delta[None]
+    distance = np.linalg.norm(nearest - points[:, None], axis=-1)
+    segment = np.argmin(distance, axis=1)
+    rows = np.arange(len(points))
+    beyond = (segment == len(start) - 1) & (t[rows, segment] >= 1.0)
+    return distance[rows, segment], beyond
+
+
 def _extend_path(xy: np.ndarray, lines: list[np.ndarray], successors: list[list[int]],
                  route: set[int], total: int, spacing: float) -> np.ndarray:
     """Continue a path (M, 2) along the lane under its end (a route lane when one is there)

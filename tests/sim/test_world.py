@@ -240,3 +240,42 @@ def test_shared_scenes_fit_the_default_maxima(name):
     assert len(first) >= 1
     np.testing.assert_allclose(first, np.broadcast_to(world.ego_log[H, :2], first.shape),
                                atol=0.5)
+
+
+def _ref(rows):
+    """ReferencePaths of polylines (each (M, 2)) at 0.1 m spacing, padded to 3 x 1500."""
+    from dtpp_jax.data.paths import ReferencePaths
+
+    out, valid = np.zeros((3, 1500, 4), np.float32), np.zeros((3, 1500), bool)
+    for p, xy in enumerate(rows):
+        out[p, : len(xy), :2], valid[p, : len(xy)] = xy, True
+    cost = np.array([float(p) if p < len(rows) else np.inf for p in range(3)], np.float32)
+    return ReferencePaths(paths=out, valid=valid, cost=cost,
+                          length_m=(valid.sum(1) - 1).clip(0).astype(np.float32) * 0.1)
+
+
+def test_paths_off_the_route_are_dropped_and_parallel_lanes_kept():
+    from dtpp_jax.sim.world_paths import route_following_paths
+
+    s = np.arange(0.0, 100.0, 0.1)
+    straight = np.stack([s, np.zeros_like(s)], 1)
+    beside = np.stack([s, np.full_like(s, 3.5)], 1)  # the next lane: a lane change
+    turn = np.stack([np.minimum(s, 20.0), np.maximum(s - 20.0, 0.0)], 1)  # left at 20 m
+    driven = np.stack([np.arange(0.0, 60.0, 2.0), np.zeros(30)], 1)  # the expert: straight
+    kept = route_following_paths(_ref([turn, straight, beside]), driven, tolerance_m=4.5,
+                                 check_m=80.0, spacing=0.1)
+    np.testing.assert_array_equal(kept.valid.any(1), [True, True, False])
+    np.testing.assert_allclose(kept.paths[0, kept.valid[0], :2], straight, atol=1e-5)
+    np.testing.assert_allclose(kept.paths[1, kept.valid[1], :2], beside, atol=1e-5)
+    assert kept.cost[2] == np.inf and kept.length_m[2] == 0 and not kept.paths[2].any()
+    # Beyond the driven line's end nothing is checked: a short log keeps the turn.
+    short = route_following_paths(_ref([turn, straight]), driven[:5], tolerance_m=4.5,
+                                  check_m=80.0, spacing=0.1)
+    np.testing.assert_array_equal(short.valid.any(1), [True, True, False])
+    np.testing.assert_allclose(short.paths[0, short.valid[0], :2], turn, atol=1e-5)
+    # No path follows, or the filter is off, or the expert stood still: all are kept.
+    for args in ((driven + [0.0, 30.0], 4.5), (driven, 0.0), (driven[:1].repeat(5, 0), 4.5)):
+        same = route_following_paths(_ref([turn, beside]), args[0], tolerance_m=args[1],
+                                     check_m=80.0, spacing=0.1)
+        np.testing.assert_array_equal(same.valid.any(1), [True, True, False])
+        np.testing.assert_allclose(same.paths[0, same.valid[0], :2], turn, atol=1e-5)

@@ -58,3 +58,11 @@ def test_no_checkpoint_means_the_shipped_one_when_it_exists(tmp_path, tiny, monk
     _, origin, _ = cli_common.planner_params(cfg, None, ["dtpp"])
     assert origin.startswith("UNTRAINED")
     assert cli_common.planner_params(cfg, None, ["idm"])[:2] == (None, "none")
+
+
+def test_training_minutes_span_the_metrics_log(tmp_path):
+    assert export.training_minutes(tmp_path / "metrics.jsonl") is None
+    rows = [{"step": 10, "time": 1000.0}, {"step": 20, "time": 1600.0},
+            {"step": 20, "split": "val", "time": 1630.0}]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    assert export.training_minutes(tmp_path / "metrics.jsonl") == pytest.approx(10.5)
