@@ -369,24 +369,24 @@ def failure_items(name: str, cfg: Config, params, entries, outputs) -> list[dict
     if not entries:
         return []
     tree = name in TREE_PLANNERS
-    if tree:
-        decide = jax.jit(lambda p, inputs, key: dtpp_plan(
-            p, inputs.scene, cfg=cfg, key=key, prune=name != "dtpp_no_prune",
-            weights_override=tpp_cost_weights(cfg=cfg.model) if name == "tpp" else None,
-            previous_plan=inputs.previous_plan, previous_valid=inputs.previous_valid))
-    else:
-        decide = jax.jit(make_planner(name, cfg=cfg))
+    decide = jax.jit(make_planner(name, cfg=cfg))  # the plan it drove (fallback included)
+    expand = jax.jit(lambda p, inputs, key: dtpp_plan(
+        p, inputs.scene, cfg=cfg, key=key, prune=name != "dtpp_no_prune",
+        weights_override=tpp_cost_weights(cfg=cfg.model) if name == "tpp" else None,
+        previous_plan=inputs.previous_plan, previous_valid=inputs.previous_valid))
     items = []
     for entry, out in zip(entries, outputs):
         world = entry.world
         step = rollout.departure_step(out, world)
         inputs = rollout.replay_inputs(world, out, step, scene_cfg=cfg.scene,
                                        planner_cfg=cfg.planner)
-        decision = jax.device_get(decide(params, inputs, jax.random.PRNGKey(step)))
+        key = jax.random.PRNGKey(step)
+        decision = jax.device_get(decide(params, inputs, key))
         route = np.asarray(world.route)[np.asarray(world.route_valid)]
         items.append({**_figure_item(entry, out, name), "step": step, "route": route,
                       "scene": jax.device_get(inputs.scene), "plan": decision.plan,
-                      "output": decision if tree else None})
+                      "valid": bool(decision.valid),
+                      "output": jax.device_get(expand(params, inputs, key)) if tree else None})
     return items
 
 

@@ -132,9 +132,14 @@ def save_rollout_figure(path: str | Path, rollouts: list[dict], *, columns: int 
 def plot_decision(ax, scene, plan, output=None, *, title: str | None = None) -> None:
     """What a closed-loop planner saw and chose at one step, in that step's ego frame: the
     map, the reference paths (dashed: path 0 black, others grey), the tree when `output`
-    (planner.plan.PlanOutput) is given (plot_tree's colours), and the plan (80, 3) red."""
+    (planner.plan.PlanOutput) is given (plot_tree's colours), and the plan (80, 3) red; with a
+    tree, a driven `plan` that is not the tree's (the fallback) is drawn purple."""
     if output is not None:
         plot_tree(ax, scene, output, title=title)
+        driven = np.asarray(plan)
+        if not np.allclose(driven, np.asarray(output.plan), atol=0.05):  # the fallback drove
+            ax.plot(driven[:, 0], driven[:, 1], color="tab:purple", lw=2.2, zorder=5,
+                    label="driven plan (fallback)")
     else:
         _draw_map(ax, scene)
         plan = np.asarray(plan)

@@ -5,7 +5,6 @@ import json
 
 import jax
 import numpy as np
-import pytest
 
 from dtpp_jax.data import scenarionet as sn
 from dtpp_jax.planner.plan import plan
