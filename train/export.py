@@ -5,7 +5,9 @@
 
 Layout of an exported folder:
   params.msgpack   the model parameters (flax.serialization msgpack of numpy arrays, f32)
-  config.json      the full Config they were trained with (dtpp_jax.config.to_dict)
+  config.json      the full Config they were trained with (dtpp_jax.config.to_dict); with
+                   --auto-numerics its model.compute_dtype and model.kernels are "auto", chosen
+                   by the machine that loads it (as the `cpu` preset does)
   training.json    step, minutes, the training command, the data folders and their sample
                    counts
 
@@ -15,6 +17,7 @@ workdir (`--checkpoint`); with no `--checkpoint` the DTPP planners use SHIPPED, 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -23,6 +26,7 @@ import numpy as np
 from flax import serialization
 
 from dtpp_jax.model.api import param_shapes
+from dtpp_jax.model.kernels import resolve_config
 from dtpp_jax.config import Config, from_dict, to_dict
 
 PARAMS_FILE, CONFIG_FILE, TRAINING_FILE = "params.msgpack", "config.json", "training.json"
@@ -34,8 +38,14 @@ def is_exported(directory) -> bool:
     return (Path(directory) / PARAMS_FILE).is_file() and (Path(directory) / CONFIG_FILE).is_file()
 
 
-def export(params, cfg: Config, out_dir, training: dict) -> Path:
-    """Write params (the model.init_params pytree), cfg and the `training` record to out_dir."""
+def export(params, cfg: Config, out_dir, training: dict, *, machine_numerics: bool = False
+           ) -> Path:
+    """Write params (the model.init_params pytree), cfg and the `training` record to out_dir.
+    machine_numerics: store model.compute_dtype and model.kernels as "auto", so that the
+    machine that loads the planner chooses them (the parameters are f32 either way)."""
+    if machine_numerics:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+            cfg.model, compute_dtype="auto", kernels="auto"))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     arrays = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32)
@@ -52,7 +62,7 @@ def load_exported(directory) -> tuple[object, Config]:
     """(params, cfg) of an exported folder. The arrays are checked against the shapes that
     the stored config's model has (model.api.param_shapes): a mismatch names the file and the leaf."""
     folder = Path(directory)
-    cfg = from_dict(json.loads((folder / CONFIG_FILE).read_text()))
+    cfg = resolve_config(from_dict(json.loads((folder / CONFIG_FILE).read_text())))
     target = param_shapes(cfg)
     stored = serialization.msgpack_restore((folder / PARAMS_FILE).read_bytes())
     flat_target = dict(_flat(target))
@@ -85,6 +95,9 @@ def main(argv=None) -> None:
     parser.add_argument("--command", default="", help="the training command, recorded")
     parser.add_argument("--data", default="", help="the training data folders, recorded")
     parser.add_argument("--note", default="")
+    parser.add_argument("--auto-numerics", action="store_true",
+                        help="store compute_dtype and kernels as 'auto' (the loading machine "
+                             "chooses them) instead of what the training machine resolved")
     args = parser.parse_args(argv)
     params, cfg = load_params(args.workdir)
     from train import checkpoint
@@ -96,7 +109,9 @@ def main(argv=None) -> None:
                 "data_index_samples": _sample_counts(record.get("data_index", {})),
                 "minutes": training_minutes(Path(args.workdir) / "metrics.jsonl"),
                 "note": args.note}
-    out = export(params, cfg, args.out, training)
+    training["trained_numerics"] = {"compute_dtype": cfg.model.compute_dtype,
+                                     "kernels": cfg.model.kernels}
+    out = export(params, cfg, args.out, training, machine_numerics=args.auto_numerics)
     size = sum(f.stat().st_size for f in out.iterdir())
     print(f"exported step {training['step']} of {args.workdir} to {out} ({size / 1e6:.1f} MB)")
 

@@ -8,6 +8,7 @@ import pytest
 import configs
 from dtpp_jax import model
 from dtpp_jax.config import replace, to_dict
+from dtpp_jax.model.kernels import resolve_config
 from train import cli_common, export
 
 
@@ -26,6 +27,16 @@ def test_round_trip_is_exact_and_keeps_the_config(tmp_path, tiny):
     for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(loaded)):
         np.testing.assert_array_equal(np.asarray(a), b)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(loaded)
+
+
+def test_machine_numerics_are_left_to_the_loading_machine(tmp_path, tiny):
+    cfg, params = tiny
+    export.export(params, cfg, tmp_path, {}, machine_numerics=True)
+    stored = json.loads((tmp_path / export.CONFIG_FILE).read_text())["model"]
+    assert (stored["compute_dtype"], stored["kernels"]) == ("auto", "auto")
+    _, loaded_cfg = export.load_exported(tmp_path)
+    assert to_dict(loaded_cfg) == to_dict(resolve_config(replace(
+        cfg, **{"model.compute_dtype": "auto", "model.kernels": "auto"})))
 
 
 def test_params_of_another_model_are_refused_with_the_leaf_named(tmp_path, tiny):
