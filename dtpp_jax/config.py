@@ -111,6 +111,9 @@ class PlannerConfig:
     # Closed-loop continuity (docs/closed_loop.md): each branch pays this weight x its mean
     # distance (m) to the previous step's plan; 0 (off) keeps the reference's choices.
     switching_weight: float = 0.0
+    # A floor under a learned collision weight (model.learned_collision_weight): the cost
+    # uses max(learned, this); 0 (off) keeps the learned weight (docs/training.md).
+    min_collision_weight: float = 0.0
     # The safe plan without a usable branch: brake at this rate (m/s^2) to a stop along the
     # best path (planner.fallback).
     fallback_decel: float = 2.0

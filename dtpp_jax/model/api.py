@@ -189,7 +189,8 @@ def branch_cost(params, encoding: Encoding, scene, ego_tree, predictions, branch
     ego_tree (M, T, 6); predictions (M, A_pred, T, 3); branch_valid (M,) bool.
     weights_override (W,) replaces the decoded cost weights (same layout as CostOutput.weights,
     e.g. to take jax.grad w.r.t. them); collision_weight_override () replaces the collision
-    weight. Returns CostOutput (scores -inf where not branch_valid).
+    weight. A learned collision weight is raised to cfg.planner.min_collision_weight.
+    Returns CostOutput (scores -inf where not branch_valid).
     """
     m = cfg.model
     _, attributes, agent_valid = _agent_inputs(scene, cfg)
@@ -204,7 +205,7 @@ def branch_cost(params, encoding: Encoding, scene, ego_tree, predictions, branch
     if collision_weight_override is not None:
         collision_weight = jnp.asarray(collision_weight_override, jnp.float32)
     elif m.learned_collision_weight:
-        collision_weight = weights[-1]
+        collision_weight = jnp.maximum(weights[-1], cfg.planner.min_collision_weight)
     else:
         collision_weight = jnp.float32(m.collision_weight)
     ego_feats = ego_features(ego_tree, dt=cfg.scene.dt)
