@@ -86,5 +86,5 @@ def test_shipped_checkpoint_is_reported_beside_the_fresh_one(sumo_set, tmp_path,
     lines = quickstart.shipped_section(cfg, scenarios, out, tmp_path)
     assert lines[1].startswith("## The shipped checkpoint")
     assert any("trained for 12 steps. a test export." in line for line in lines)
-    assert any(line.startswith("| dtpp |") for line in lines)
+    assert "\n| dtpp |" in "\n".join(lines)
     assert (tmp_path / "closed_loop_shipped" / "closed_loop.json").exists()
