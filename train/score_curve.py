@@ -67,7 +67,7 @@ def _plot(path: Path, rows, baselines, mode: str, planner: str, title: str, test
     minutes = [r[0] for r in rows]
     ax.errorbar(minutes, [r[1] for r in rows],
                 yerr=[[r[1] - r[2] for r in rows], [r[3] - r[1] for r in rows]],
-                fmt="o-", color="tab:red", capsize=3, label=planner)
+                fmt="o-", color="k", capsize=3, label=planner)
     for (name, (v, lo, hi)), colour in zip(baselines.items(), plt.cm.tab10.colors):
         ax.axhline(v, color=colour, ls="--", lw=1, label=name)
         ax.axhspan(lo, hi, color=colour, alpha=0.08)

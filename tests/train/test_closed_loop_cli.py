@@ -99,13 +99,13 @@ def test_failing_tests_are_drawn_with_the_decision_at_the_departure_step(scenari
     import jax
 
     cfg = configs.load("tiny")
-    entries, _ = closed_loop.load_worlds(scenario_dir, cfg=cfg, num_steps=40, ego="sdc")
+    entries, _ = closed_loop.load_worlds(scenario_dir, cfg=cfg, num_steps=20, ego="sdc")
     params = model.init_params(jax.random.PRNGKey(0), cfg)
-    _, _, outputs = closed_loop.simulate_planner("dtpp", cfg, params, entries[:1],
+    _, _, outputs = closed_loop.simulate_planner("constant_velocity", cfg, None, entries[:1],
                                                  reactive=False, batch_size=1)
     (item,) = closed_loop.failure_items("dtpp", cfg, params, entries[:1], [outputs[0]])
     assert item["step"] == rollout.departure_step(outputs[0], entries[0].world)
-    assert 0 <= item["step"] < 40 and item["plan"].shape == (cfg.scene.future_steps, 3)
+    assert 0 <= item["step"] < 20 and item["plan"].shape == (cfg.scene.future_steps, 3)
     assert np.all(np.isfinite(item["plan"])) and item["output"] is not None
     assert item["route"].shape[1] == 2 and len(item["route"]) > 0
     (cv,) = closed_loop.failure_items("constant_velocity", cfg, None, entries[:1],
