@@ -373,7 +373,8 @@ def failure_items(name: str, cfg: Config, params, entries, outputs) -> list[dict
     expand = jax.jit(lambda p, inputs, key: dtpp_plan(
         p, inputs.scene, cfg=cfg, key=key, prune=name != "dtpp_no_prune",
         weights_override=tpp_cost_weights(cfg=cfg.model) if name == "tpp" else None,
-        previous_plan=inputs.previous_plan, previous_valid=inputs.previous_valid))
+        previous_plan=inputs.previous_plan, previous_valid=inputs.previous_valid)) \
+        if tree else None
     items = []
     for entry, out in zip(entries, outputs):
         world = entry.world
@@ -385,7 +386,6 @@ def failure_items(name: str, cfg: Config, params, entries, outputs) -> list[dict
         route = np.asarray(world.route)[np.asarray(world.route_valid)]
         items.append({**_figure_item(entry, out, name), "step": step, "route": route,
                       "scene": jax.device_get(inputs.scene), "plan": decision.plan,
-                      "valid": bool(decision.valid),
                       "output": jax.device_get(expand(params, inputs, key)) if tree else None})
     return items
 

@@ -28,6 +28,7 @@ from flax import serialization
 from dtpp_jax.model.api import param_shapes
 from dtpp_jax.model.kernels import resolve_config
 from dtpp_jax.config import Config, from_dict, to_dict
+from train import checkpoint
 
 PARAMS_FILE, CONFIG_FILE, TRAINING_FILE = "params.msgpack", "config.json", "training.json"
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "dtpp-cpu"
@@ -100,17 +101,14 @@ def main(argv=None) -> None:
                              "chooses them) instead of what the training machine resolved")
     args = parser.parse_args(argv)
     params, cfg = load_params(args.workdir)
-    from train import checkpoint
-
     folder = Path(args.workdir) / "checkpoints"
     record = checkpoint.read_record(folder)
     training = {"step": checkpoint.latest_step(checkpoint.manager(folder)),
                 "command": args.command, "data": args.data.split(",") if args.data else [],
                 "data_index_samples": _sample_counts(record.get("data_index", {})),
                 "minutes": training_minutes(Path(args.workdir) / "metrics.jsonl"),
-                "note": args.note}
-    training["trained_numerics"] = {"compute_dtype": cfg.model.compute_dtype,
-                                     "kernels": cfg.model.kernels}
+                "note": args.note, "trained_numerics": {"compute_dtype": cfg.model.compute_dtype,
+                                                        "kernels": cfg.model.kernels}}
     out = export(params, cfg, args.out, training, machine_numerics=args.auto_numerics)
     size = sum(f.stat().st_size for f in out.iterdir())
     print(f"exported step {training['step']} of {args.workdir} to {out} ({size / 1e6:.1f} MB)")

@@ -87,7 +87,8 @@ def route_following_paths(ref: paths.ReferencePaths, driven: np.ndarray, *, tole
     if not keep:
         return ref
     order = keep + [p for p in range(ref.paths.shape[0]) if p not in keep]
-    valid = ref.valid[order] & np.isin(order, keep)[:, None]
+    valid = ref.valid[order]
+    valid[len(keep):] = False  # the dropped paths become padding rows
     kept = valid.any(axis=1)
     return ref.replace(
         paths=np.where(valid[..., None], ref.paths[order], 0.0).astype(ref.paths.dtype),
